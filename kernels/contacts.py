@@ -75,6 +75,12 @@ def displacement_check(
         flags_out[0] = 1
 
 
+@wp.kernel
+def count_event(counter: wp.array(dtype=wp.int32)):
+    """counter[0] += 1 (device-side event counters, e.g. rebuilds inside a graph)."""
+    counter[0] = counter[0] + 1
+
+
 @wp.func
 def lookup_history(
     old_count: wp.array(dtype=wp.int32),

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import warp as wp
 
-from warp_lbmdem.errors import SceneError, StabilityError
+from warp_lbmdem.errors import LbmDemError, SceneError, StabilityError
 from warp_lbmdem.kernels import contacts as kc
 from warp_lbmdem.kernels import integrate as ki
 
@@ -453,7 +453,21 @@ class ContactState:
         self.normal_force = wp.zeros((n, capacity), dtype=float, device=device)
         self.wall_normal_force = wp.zeros((n, max(n_walls, 1)), dtype=float, device=device)
         self.needs_rebuild = True
-        self.builds = 0
+        self.host_builds = 0  # rebuilds made by the host-driven path
+        self.device_builds = wp.zeros(1, dtype=wp.int32, device=device)  # ... and inside graphs / capture_if
+        self.overflow = wp.zeros(2, dtype=wp.int32, device=device)  # device-side rebuilds: [pairs lost, max needed]
+        self._next = None
+
+    @property
+    def builds(self) -> int:
+        """Neighbour-list rebuilds so far (one small read when the device counted some)."""
+        return self.host_builds + int(self.device_builds.numpy()[0])
+
+    def next_buffers(self):
+        """Pre-allocated (count, neighbours, xi) a device-side rebuild writes into before copying back."""
+        if self._next is None or self._next[1].shape[1] != self.capacity:
+            self._next = self.allocate_next(self.capacity)
+        return self._next
 
     def allocate_next(self, capacity):
         n = self.count.shape[0]
@@ -543,14 +557,17 @@ def _make_grid(model: ParticleModel, positions_np=None):
 
 
 def _rebuild(model: ParticleModel, grid, st: ParticleState):
-    """Rebuild st.contacts' neighbour list from st.position, carrying history by partner id."""
+    """Rebuild st.contacts' neighbour list from st.position, carrying history by partner id.
+
+    Host-driven: the overflow count is read back and the capacity grown until every pair
+    fits.  While the capacity is unchanged the list keeps its arrays (graphs stay valid)."""
     c = st.contacts
     box_lo, box_len, periodic = model._box_args()
     overflow = wp.zeros(2, dtype=wp.int32, device=model.device)
     grid.build(st.position, model.query_radius)
     capacity = c.capacity
     while True:
-        cnt, nb, xi = c.allocate_next(capacity)
+        cnt, nb, xi = c.next_buffers() if capacity == c.capacity else c.allocate_next(capacity)
         overflow.zero_()
         wp.launch(
             kc.rebuild_neighbour_list,
@@ -573,10 +590,37 @@ def _rebuild(model: ParticleModel, grid, st: ParticleState):
         capacity = new_capacity
     if capacity != c.capacity:
         c.normal_force = wp.zeros((model.count, capacity), dtype=float, device=model.device)
-    c.count, c.neighbours, c.xi = cnt, nb, xi
-    c.capacity = capacity
+        c.count, c.neighbours, c.xi = cnt, nb, xi
+        c.capacity = capacity
+        c._next = None
+    else:
+        wp.copy(c.count, cnt)
+        wp.copy(c.neighbours, nb)
+        wp.copy(c.xi, xi)
     c.needs_rebuild = False
-    c.builds += 1
+    c.host_builds += 1
+
+
+def _rebuild_on_device(model: ParticleModel, grid, st: ParticleState):
+    """Rebuild into fixed-capacity buffers with no host read, so it can sit in a CUDA graph
+    (inside ``wp.capture_if``).  Pairs beyond the capacity are counted in ``contacts.overflow``;
+    :meth:`DEMSolver.check_device_flags` reads that back at the periodic check."""
+    c = st.contacts
+    box_lo, box_len, periodic = model._box_args()
+    cnt, nb, xi = c.next_buffers()
+    grid.build(st.position, model.query_radius)
+    wp.launch(
+        kc.rebuild_neighbour_list,
+        dim=model.count,
+        inputs=[grid.id, st.position, model.radius, model.query_radius, model.skin, box_lo, box_len, periodic,
+                c.count, c.neighbours, c.xi, c.capacity],
+        outputs=[cnt, nb, xi, c.positions_at_build, c.overflow],
+        device=model.device,
+    )
+    wp.copy(c.count, cnt)
+    wp.copy(c.neighbours, nb)
+    wp.copy(c.xi, xi)
+    wp.launch(kc.count_event, dim=1, inputs=[c.device_builds], device=model.device)
 
 
 def _worst_overlap(model: ParticleModel, st: ParticleState):
@@ -652,12 +696,26 @@ class DEMSolver:
             self._torque_scratch = wp.zeros(n, dtype=wp.vec3, device=self.model.device)
         return self._torque_scratch
 
-    def update_neighbours(self, state: ParticleState) -> bool:
-        """Rebuild the neighbour list if needed; returns True if it was rebuilt."""
+    def update_neighbours(self, state: ParticleState) -> bool | None:
+        """Rebuild the neighbour list if needed; returns True if it was rebuilt.
+
+        During a graph capture the decision stays on the device (``wp.capture_if`` on the
+        displacement flag, fixed-capacity rebuild) and None is returned; the flags it leaves
+        are read by :meth:`check_device_flags` at the periodic check."""
         m = self.model
         c = state.contacts
+        box_lo, box_len, periodic = m._box_args()
+        if wp.get_device(m.device).is_capturing:
+            if c.needs_rebuild or self.rebuild_every_step:
+                raise LbmDemError("a DEM state whose neighbour list is stale cannot be stepped inside a graph "
+                                  "capture: step it once outside the capture first")
+            self._flags[0:1].zero_()  # [1] (non-finite particle) accumulates until check_device_flags
+            wp.launch(kc.displacement_check, dim=m.count,
+                      inputs=[state.position, c.positions_at_build, 0.5 * m.skin, box_len, periodic],
+                      outputs=[self._flags], device=m.device)
+            wp.capture_if(self._flags, on_true=_rebuild_on_device, model=m, grid=self.grid, st=state)
+            return None
         if not (c.needs_rebuild or self.rebuild_every_step):
-            box_lo, box_len, periodic = m._box_args()
             self._flags.zero_()
             wp.launch(kc.displacement_check, dim=m.count,
                       inputs=[state.position, c.positions_at_build, 0.5 * m.skin, box_len, periodic],
@@ -671,6 +729,35 @@ class DEMSolver:
             if flags[0] == 0:
                 return False
         _rebuild(m, self.grid, state)
+        return True
+
+    def prepare_capture(self, state: ParticleState):
+        """Make ``state`` ready to be stepped inside a graph capture: a fresh neighbour list,
+        the grid's sort buffers reserved, the scratch arrays allocated."""
+        m = self.model
+        if state.contacts.needs_rebuild:
+            _rebuild(m, self.grid, state)
+        self.grid.reserve(m.count)
+        state.contacts.next_buffers()
+        self._scratch_torque(m.count)
+
+    def check_device_flags(self, state: ParticleState) -> bool:
+        """After graph replays: raise on a non-finite particle; on a neighbour-list overflow,
+        warn, grow the list (a host rebuild) and return True (graphs holding the old list
+        must be captured again).  One small read."""
+        flags = self._flags.numpy()
+        if flags[1] > 0:
+            raise StabilityError(f"non-finite position for particle {int(flags[1]) - 1} by step {state.step_count}",
+                                 step=state.step_count, particle=int(flags[1]) - 1)
+        c = state.contacts
+        ov = c.overflow.numpy()
+        if ov[0] == 0:
+            return False
+        warnings.warn(f"DEM neighbour list overflowed inside a graph: {int(ov[0])} pair slots were missing "
+                      f"(capacity {c.capacity}, up to {int(ov[1])} needed) since the last check; growing the list",
+                      RuntimeWarning, stacklevel=2)
+        c.overflow.zero_()
+        _rebuild(self.model, self.grid, state)
         return True
 
     def step(self, state_in: ParticleState, state_out: ParticleState | None = None, dt: float | None = None,
@@ -757,7 +844,7 @@ class DEMSolver:
             timers["neighbours"] = timers.get("neighbours", 0.0) + (t1 - t0)
             timers["contacts"] = timers.get("contacts", 0.0) + (t2 - t1)
             timers["integrate"] = timers.get("integrate", 0.0) + (t3 - t2)
-            timers["rebuilds"] = timers.get("rebuilds", 0) + int(rebuilt)
+            timers["rebuilds"] = timers.get("rebuilds", 0) + int(bool(rebuilt))
         return state_out
 
     def run(self, state: ParticleState, steps: int, dt: float | None = None) -> ParticleState:

@@ -1,0 +1,70 @@
+"""Graph capture: the steps that a CUDA graph holds (DEM sub-steps with the neighbour-list
+decision on the device, the fluid step, the coupled step) replay to the same numbers as the
+step-by-step host-driven path.  Warp records CPU graphs the same way, so this runs in CI."""
+
+import warnings
+
+import numpy as np
+import pytest
+import warp as wp
+
+from warp_lbmdem.bench_dem import _bed
+from warp_lbmdem.dem import DEMSolver, Material, ParticleModel
+
+DEVICE = "cpu"
+
+
+def _dem_bed(n=120, max_neighbours=None, skin=2e-6):
+    radius, x, lo, hi = _bed(n, seed=3)
+    mat = Material(E=6.1e8, nu=0.4, mu=0.5, e=0.3, density=2650.0)
+    kw = {"skin": skin} if max_neighbours is None else {"max_neighbours": max_neighbours, "skin": skin}
+    model = ParticleModel(radius, mat, box_lo=lo, box_hi=hi, periodic=(True, True, True), gravity=(0, 0, 0),
+                          device=DEVICE, **kw)
+    v = np.random.default_rng(4).normal(scale=0.3, size=x.shape)
+    return model, model.state(x, velocities=v, overlap_tolerance=0.2)
+
+
+def test_dem_steps_in_a_graph_match_host_driven_steps():
+    model, a = _dem_bed()
+    b = a.copy()
+    solver_a, solver_b = DEMSolver(model, v_max=2.0), DEMSolver(model, v_max=2.0)
+    solver_a.step(a)
+    solver_b.step(b)
+    solver_b.prepare_capture(b)
+    chunk, chunks = 10, 6
+    builds_a0, builds_b0 = a.contacts.builds, b.contacts.builds
+    with wp.ScopedCapture(device=DEVICE) as cap:
+        for _ in range(chunk):
+            solver_b.step(b)
+    for _ in range(chunks):
+        for _ in range(chunk):
+            solver_a.step(a)
+        wp.capture_launch(cap.graph)
+        assert not solver_b.check_device_flags(b)
+    rebuilds_a = a.contacts.builds - builds_a0
+    rebuilds_b = b.contacts.builds - builds_b0
+    assert rebuilds_a >= 3  # the grains move far enough for the decision to matter
+    assert rebuilds_b == rebuilds_a
+    np.testing.assert_array_equal(b.position.numpy(), a.position.numpy())
+    np.testing.assert_array_equal(b.velocity.numpy(), a.velocity.numpy())
+    np.testing.assert_array_equal(b.contacts.xi.numpy(), a.contacts.xi.numpy())
+
+
+def test_dem_overflow_inside_a_graph_is_reported_and_grown():
+    model, st = _dem_bed(max_neighbours=2)
+    solver = DEMSolver(model, v_max=2.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        solver.step(st)  # host-driven: grows the list to fit
+    cap0 = st.contacts.capacity
+    st.contacts.capacity = 2  # pretend the list is small again, keep its arrays
+    st.contacts._next = None
+    solver.prepare_capture(st)
+    st.contacts.capacity = 2
+    with wp.ScopedCapture(device=DEVICE) as cap:
+        for _ in range(40):
+            solver.step(st)
+    wp.capture_launch(cap.graph)
+    with pytest.warns(RuntimeWarning, match="overflowed inside a graph"):
+        assert solver.check_device_flags(st)
+    assert st.contacts.capacity >= cap0
