@@ -168,7 +168,7 @@ def make_step_kernel(cfg: StepConfig):
         rho_low: C,
         rho_high: C,
         u_low: V3,
-        seed: int,
+        seed: wp.array(dtype=wp.int32),
         f_out: wp.array2d(dtype=S),
         rho_out: wp.array(dtype=C),
         u_out: wp.array(dtype=V3),
@@ -460,7 +460,7 @@ def make_step_kernel(cfg: StepConfig):
             # stochastic rounding: a uniform dither of one fp16 ulp before round-to-nearest makes
             # the stored value unbiased, so slow modes whose change per step is below an ulp do not
             # stagnate (plain rounding freezes a Poiseuille profile ~4 % off at tau = 0.8)
-            rng = wp.rand_init(seed, cell)
+            rng = wp.rand_init(seed[1], cell)
             for q in range(Q):
                 v = float(out[q])
                 a = wp.abs(v)

@@ -53,3 +53,12 @@ def total_mass_momentum(
     wp.atomic_add(out, 1, jx)
     wp.atomic_add(out, 2, jy)
     wp.atomic_add(out, 3, jz)
+
+
+@wp.kernel(enable_backward=False)
+def advance_seed(seed: wp.array(dtype=wp.int32)):
+    """seed = [step, dither seed]: step += 1 and the seed of the new step, step × 2654435761 mod
+    (2³¹ − 1) (lbm._step_seed on the host), so graphs replay with fresh stochastic rounding."""
+    step = wp.int64(seed[0]) + wp.int64(1)
+    seed[0] = wp.int32(step)
+    seed[1] = wp.int32((step * wp.int64(2654435761)) % wp.int64(2147483647))

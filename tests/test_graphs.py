@@ -68,3 +68,33 @@ def test_dem_overflow_inside_a_graph_is_reported_and_grown():
     with pytest.warns(RuntimeWarning, match="overflowed inside a graph"):
         assert solver.check_device_flags(st)
     assert st.contacts.capacity >= cap0
+
+
+@pytest.mark.parametrize("precision", ["fp32", "fp16"])
+def test_fluid_steps_in_a_graph_match(precision):
+    from warp_lbmdem.lbm import FluidModel, FluidSolver
+
+    shape = (8, 6, 10)
+    rng = np.random.default_rng(5)
+    u0 = rng.uniform(-0.02, 0.02, size=(shape[2], shape[1], shape[0], 3))
+    model = FluidModel(shape=shape, tau=0.7, collision="trt", precision=precision, body_force=(1e-5, 0, 0),
+                       device=DEVICE)
+    results = []
+    for graph in (False, True):
+        solver = FluidSolver(model, threads=2)
+        a, b = model.state(u=u0), model.state()
+        if graph:
+            with wp.ScopedCapture(device=DEVICE) as cap:
+                solver.step(a, b)
+                solver.step(b, a, macro=True)
+            for _ in range(5):
+                wp.capture_launch(cap.graph)
+        else:
+            for _ in range(5):
+                solver.step(a, b)
+                solver.step(b, a, macro=True)
+        results.append((a.f.numpy().astype(np.float64), a.u.numpy(), solver._seed.numpy()))
+    np.testing.assert_array_equal(results[1][0], results[0][0])
+    np.testing.assert_array_equal(results[1][1], results[0][1])
+    if precision == "fp16":
+        assert results[0][2][0] == 10 and np.array_equal(results[1][2], results[0][2])

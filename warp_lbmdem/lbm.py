@@ -196,6 +196,11 @@ class FluidModel:
         return st
 
 
+def _step_seed(step: int) -> int:
+    """The fp16 dither seed of a step (the same formula as ``reduce.advance_seed``)."""
+    return int(step) * 2654435761 % 2147483647
+
+
 class FluidState:
     """Distributions and macroscopic fields; plain warp arrays."""
 
@@ -271,7 +276,22 @@ class FluidSolver:
         self.threads = max(1, min(int(threads), nz)) if self.device.is_cpu else 1
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         self._recorded = {}
-        self.steps_done = 0
+        # [step, seed of that step's stochastic rounding]: advanced on the device after each fp16
+        # step, so a captured graph draws fresh dither every replay
+        self._seed = wp.zeros(2, dtype=wp.int32, device=d)
+        self._advance = None
+        self._steps = 0
+
+    @property
+    def steps_done(self) -> int:
+        return self._steps
+
+    @steps_done.setter
+    def steps_done(self, value):
+        """Set the step counter (a resumed run), and with it the fp16 dither seed."""
+        self._steps = int(value)
+        self._seed.assign(wp.array(np.array([self._steps, _step_seed(self._steps)], dtype=np.int32),
+                                   dtype=wp.int32, device="cpu"))
 
     def _inputs(self, state_in, state_out, macro, psm, z0):
         m = self.model
@@ -298,7 +318,7 @@ class FluidSolver:
             C(m.rho_low),
             C(m.rho_high),
             self._V3(*[float(v) for v in m.u_low]),
-            int(self.steps_done * 2654435761 % 2147483647),
+            self._seed,
             state_out.f,
             state_out.rho if macro else self._dummy_rho,
             state_out.u if macro else self._dummy_u,
@@ -307,7 +327,6 @@ class FluidSolver:
 
     # indices of the kernel's scalar parameters that may change between steps (see _inputs)
     _SCALARS = slice(12, 19)
-    _SEED = 19
 
     def _scalars(self):
         m = self.model
@@ -356,18 +375,19 @@ class FluidSolver:
             raise ValueError("this fluid model has partially saturated cells: pass psm=")
         p = psm if psm is not None else self._no_psm
         launches = self._launches(state_in, state_out, macro, p)
-        if m.precision == "fp16":
-            seed = int(self.steps_done * 2654435761 % 2147483647)
-            for launch in launches:
-                launch.set_param_at_index(self._SEED, seed)
-        if self._pool is None or len(launches) == 1:
-            for launch in launches:
+        if self._pool is None or len(launches) == 1 or self.device.is_capturing:
+            for launch in launches:  # a capture records the launches of its own thread only
                 launch.launch()
         else:
             futures = [self._pool.submit(launch.launch) for launch in launches]
             for fu in futures:
                 fu.result()
-        self.steps_done += 1
+        if m.precision == "fp16":
+            if self._advance is None:
+                self._advance = wp.launch(reduce.advance_seed, dim=1, inputs=[self._seed], device=self.device,
+                                          record_cmd=True)
+            self._advance.launch()
+        self._steps += 1
 
     def check(self, state: FluidState, step=None, u_max=U_MAX_GUARD):
         """Raise StabilityError if ρ or u of ``state`` (its last macro step) is non-finite or |u| > u_max.
