@@ -312,14 +312,16 @@ def solid_fraction_field(
 
 
 @wp.kernel(enable_backward=False)
-def max_displacement(
+def moved_beyond(
     pos: wp.array(dtype=wp.vec3),
     pos_ref: wp.array(dtype=wp.vec3),
     box_len: wp.vec3,
     periodic: wp.vec3i,
-    out_max: wp.array(dtype=float),
+    threshold: float,
+    flag: wp.array(dtype=wp.int32),
 ):
-    """out_max[0] = the largest distance (minimum image on periodic axes) between pos and pos_ref."""
+    """flag[0] = 1 if some grain is farther than threshold (minimum image on periodic axes)
+    from pos_ref (the caller zeroes flag; a device-side branch reads it)."""
     p = wp.tid()
     d = pos[p] - pos_ref[p]
     for a in range(3):
@@ -329,4 +331,5 @@ def max_displacement(
                 d[a] = d[a] - box_len[a]
             if d[a] < -h:
                 d[a] = d[a] + box_len[a]
-    wp.atomic_max(out_max, 0, wp.length(d))
+    if wp.dot(d, d) > threshold * threshold:
+        flag[0] = 1

@@ -98,3 +98,38 @@ def test_fluid_steps_in_a_graph_match(precision):
     np.testing.assert_array_equal(results[1][1], results[0][1])
     if precision == "fp16":
         assert results[0][2][0] == 10 and np.array_equal(results[1][2], results[0][2])
+
+
+def _run_sim(name, overrides, graphs, packing=None):
+    from warp_lbmdem.scene import load_scene
+    from warp_lbmdem.simulation import Simulation
+
+    sim = Simulation(load_scene(name, overrides=overrides), device=DEVICE, packing=packing)
+    sim.use_graphs = graphs
+    res = sim.run()
+    return sim, res
+
+
+def test_settling_sphere_from_graphs_matches_eager():
+    """Moving grain: re-voxelise decision, fluid step, force, DEM sub-steps in one graph."""
+    from warp_lbmdem.cases_moving import SETTLING_QUICK
+
+    ov = SETTLING_QUICK + ["run.max_steps=150", "run.check_interval=50", "run.min_steps=150"]
+    eager, r_e = _run_sim("settling_sphere", ov, graphs=False)
+    graph, r_g = _run_sim("settling_sphere", ov, graphs=True)
+    assert graph.graph_replays == 50 and eager.graph_replays == 0  # intervals 2 and 3: 25 pairs each
+    assert r_g.counters == r_e.counters
+    assert r_e.counters["voxelisations"] > 10
+    np.testing.assert_array_equal(graph.dem_state.position.numpy(), eager.dem_state.position.numpy())
+    np.testing.assert_array_equal(graph.fluid_state.f.numpy(), eager.fluid_state.f.numpy())
+    assert graph.dem_state.step_count == eager.dem_state.step_count
+    assert graph.fluid_solver.steps_done == eager.fluid_solver.steps_done == 150
+
+
+def test_frozen_array_from_graphs_matches_eager():
+    ov = ["domain.cells_per_diameter=8", "run.max_steps=120", "run.check_interval=40", "run.min_steps=120"]
+    eager, r_e = _run_sim("sphere_array_sc", ov, graphs=False)
+    graph, r_g = _run_sim("sphere_array_sc", ov, graphs=True)
+    assert graph.graph_replays > 0
+    assert r_g.k_m_s == r_e.k_m_s
+    np.testing.assert_array_equal(graph.fluid_state.f.numpy(), eager.fluid_state.f.numpy())

@@ -124,14 +124,23 @@ def _fmt(v):
 
 
 def _timed_steps(sim, steps):
-    timers = {}
-    sim.step()  # warm-up (module load)
+    """(seconds per step with no synchronisation inside the loop — graphs on CUDA —, graph
+    replays used, seconds per stage from a second run synchronised around each stage)."""
+    sim.advance(2)  # warm-up: module load, neighbour lists, the graphs' capture
+    sim.advance(2)
     wp.synchronize_device(sim.device)
+    replays = sim.graph_replays
+    steps = max(2, steps - steps % 2)
     t0 = time.perf_counter()
-    for _ in range(steps):
-        sim.step(timers=timers)
+    sim.advance(steps)
     wp.synchronize_device(sim.device)
-    return (time.perf_counter() - t0) / steps, {k: v / steps for k, v in timers.items()}
+    t = (time.perf_counter() - t0) / steps
+    replays = sim.graph_replays - replays
+    timers = {}
+    n_split = max(2, min(steps, 20))
+    for _ in range(n_split):
+        sim.step(timers=timers)
+    return t, replays, {k: v / n_split for k, v in timers.items()}
 
 
 def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, viscosity=5e-5):
@@ -154,19 +163,22 @@ def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, vis
     rows = []
     sim = Simulation(load_scene("default", overrides=common), device=device, packing=packing)
     packing = sim.packing
-    t, stages = _timed_steps(sim, steps)
+    t, replays, stages = _timed_steps(sim, steps)
     cells = sim.fluid_model.cell_count
     fluid_cells = int(cells - sim.fluid_model.solid.sum())
     empty = bench_lbm(size=int(round(cells ** (1 / 3))), steps=steps, device=device)
     rows.append({"benchmark": "coupled_frozen", "device": device.alias, "lattice": list(sim.shape), "cells": cells,
                  "fluid_cells": fluid_cells, "grains": len(packing.radii), "seconds_per_step": t,
                  "fluid_mlups": fluid_cells / t / 1e6, "lattice_mlups": cells / t / 1e6,
-                 "empty_box_mlups": empty["mlups"], "fraction_of_empty_box": cells / t / 1e6 / empty["mlups"]})
+                 "empty_box_mlups": empty["mlups"], "fraction_of_empty_box": cells / t / 1e6 / empty["mlups"],
+                 "fluid_fraction_of_empty_box": fluid_cells / t / 1e6 / empty["mlups"],
+                 "graph_replays": replays})
     sim2 = Simulation(load_scene("default", overrides=common + ["particles.frozen=false"]), device=device,
                       packing=packing)
-    t2, stages2 = _timed_steps(sim2, max(2, steps // 2))
+    t2, replays2, stages2 = _timed_steps(sim2, max(2, steps // 2))
     row = {"benchmark": "coupled_moving", "device": device.alias, "lattice": list(sim2.shape), "cells": cells,
-           "grains": len(packing.radii), "dem_substeps": sim2.dem_substeps, "seconds_per_step": t2}
+           "grains": len(packing.radii), "dem_substeps": sim2.dem_substeps, "seconds_per_step": t2,
+           "graph_replays": replays2, "seconds_per_step_synchronised_split": sum(stages2.values())}
     for k, v in stages2.items():
         row[f"{k}_s"] = v
     rows.append(row)

@@ -39,7 +39,8 @@ def _bed(n_particles: int, seed: int = 0):
     return radius, x, box_lo, box_hi
 
 
-def bench_dem(n_particles: int = 10_000, device=None, steps: int = 200, warmup: int = 10, seed: int = 0) -> dict:
+def bench_dem(n_particles: int = 10_000, device=None, steps: int = 200, warmup: int = 10, seed: int = 0,
+              graph: bool = True) -> dict:
     """Time ``steps`` DEM steps of an ``n_particles`` bed; returns a dict of figures.
 
     Keys: particles, steps, device, dt, particle_steps_per_s, steps_per_s, time_per_step_s,
@@ -58,18 +59,44 @@ def bench_dem(n_particles: int = 10_000, device=None, steps: int = 200, warmup: 
     for _ in range(warmup):
         solver.step(state)
     wp.synchronize_device(device)
-    timers: dict = {}
-    contacts = 0
-    walls = 0
+    builds0 = state.contacts.builds
+    # headline: no synchronisation inside the loop; on CUDA the steps replay from a graph
+    # (chunks of `chunk` steps, the neighbour-list decision on the device)
+    graphed = bool(graph and device.is_cuda)
+    chunk = min(steps, 50)
+    if graphed:
+        solver.prepare_capture(state)
+        with wp.ScopedCapture(device=device) as cap:
+            for _ in range(chunk):
+                solver.step(state)
+        run = lambda: wp.capture_launch(cap.graph)  # noqa: E731
+    else:
+        def run():
+            for _ in range(chunk):
+                solver.step(state)
+    run()  # warm-up of the graph
+    wp.synchronize_device(device)
+    reps = max(1, steps // chunk)
     t0 = time.perf_counter()
-    for _ in range(steps):
-        solver.step(state, timers=timers)
+    for _ in range(reps):
+        run()
     wp.synchronize_device(device)
     wall_time = time.perf_counter() - t0
+    if graphed:
+        solver.check_device_flags(state)
+    rebuilds = state.contacts.builds - builds0
+    steps_timed = reps * chunk
+    # split: a second, shorter run with a synchronisation around each stage (slower in total)
+    timers: dict = {}
+    split_steps = max(1, min(steps_timed, 50))
+    for _ in range(split_steps):
+        solver.step(state, timers=timers)
+    wp.synchronize_device(device)
     cc = state.contact_count.numpy()
     contacts, walls = int(cc[0]), int(cc[1])
-    split = {k: timers[k] / steps for k in ("neighbours", "contacts", "integrate")}
+    split = {k: timers[k] / split_steps for k in ("neighbours", "contacts", "integrate")}
     total = sum(split.values())
+    steps = steps_timed
     return {
         "particles": int(n_particles),
         "steps": int(steps),
@@ -80,7 +107,8 @@ def bench_dem(n_particles: int = 10_000, device=None, steps: int = 200, warmup: 
         "time_per_step_s": wall_time / steps,
         "contacts_per_particle": 2.0 * contacts / n_particles,
         "wall_contacts": walls,
-        "rebuilds": int(timers.get("rebuilds", 0)),
+        "rebuilds": int(rebuilds),
+        "graph": graphed,
         "time_per_step_split_s": split,
         "fraction_split": {k: v / total for k, v in split.items()} if total > 0 else {},
     }

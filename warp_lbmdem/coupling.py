@@ -60,7 +60,8 @@ class PsmLattice:
         self.overflow = wp.zeros(2, dtype=wp.int32, device=d)
         self.force_lu = wp.zeros(max(self.n, 1), dtype=wp.vec3, device=d)
         self.torque_lu = wp.zeros(max(self.n, 1), dtype=wp.vec3, device=d)
-        self.voxelisations = 0  # counter: a frozen bed must stay at 1
+        self._host_voxelisations = 0  # counters: a frozen bed must stay at 1
+        self._device_voxelisations = wp.zeros(1, dtype=wp.int32, device=d)  # ... inside graphs
         self.force_reductions = 0
         p = model.periodic
         self._dims = (nx, ny, nz, int(p[0]), int(p[1]), int(p[2]))
@@ -86,7 +87,8 @@ class PsmLattice:
                   inputs=[self.n_entries, a.psm_cell, a.psm_index, self.cell_count, a.psm_particle, a.psm_eps,
                           self.entry_fill, a.psm_exchange], device=d)
         self.n_entries.zero_()
-        self.overflow.zero_()
+        if check:
+            self.overflow.zero_()  # else the flags accumulate until check_overflow()
         nx, ny, nz, px, py, pz = self._dims
         wp.launch(vk.mark_cells, dim=self.n, inputs=[a.particle_pos, self.radius_lu, nx, ny, nz, px, py, pz],
                   outputs=[self.cell_count], device=d)
@@ -96,12 +98,22 @@ class PsmLattice:
         wp.launch(vk.fill_entries, dim=self.n,
                   inputs=[a.particle_pos, self.radius_lu, nx, ny, nz, px, py, pz, self.subsamples, PSM_SLOTS,
                           a.psm_index, self.entry_fill, a.psm_particle, a.psm_eps, self.overflow], device=d)
-        self.voxelisations += 1
+        if wp.get_device(d).is_capturing:
+            wp.launch(_count_event, dim=1, inputs=[self._device_voxelisations], device=d)
+        else:
+            self._host_voxelisations += 1
         if check:
             self.check_overflow()
 
+    @property
+    def voxelisations(self) -> int:
+        """Re-voxelisations so far (one small read when graphs counted some on the device)."""
+        return self._host_voxelisations + int(self._device_voxelisations.numpy()[0])
+
     def check_overflow(self):
+        """Raise if a voxelisation since the last check overflowed the cell list or a cell's slots."""
         ov = self.overflow.numpy()
+        self.overflow.zero_()
         if ov[0] > 0:
             raise LbmDemError(f"partially saturated cell list overflowed by {int(ov[0])} cells "
                               f"(capacity {self.capacity}); pass a larger capacity")
@@ -147,6 +159,11 @@ class PsmLattice:
 
     def entries_used(self):
         return int(self.n_entries.numpy()[0])
+
+
+@wp.kernel(enable_backward=False)
+def _count_event(counter: wp.array(dtype=wp.int32)):
+    counter[0] = counter[0] + 1
 
 
 @wp.kernel(enable_backward=False)

@@ -22,6 +22,7 @@ import numpy as np
 import warp as wp
 
 from .coupling import PsmLattice
+from .kernels import voxelize as vk
 from .errors import SceneError, StabilityError
 from .lbm import FluidModel, FluidSolver
 from .units import LatticeUnits
@@ -141,6 +142,10 @@ class Simulation:
         self.dem_steps = 0
         self.history = {"step": [], "discharge_velocity_m_s": [], "pressure_drop_pa": [], "k_m_s": []}
         self.callbacks = []
+        self.use_graphs = None  # None: graphs on CUDA; True/False to force (tests capture on the CPU)
+        self._graphs = {}
+        self._graph_error = None
+        self.graph_replays = 0
         self.packing = packing
         self.particles = None
         self.psm = None
@@ -487,7 +492,7 @@ class Simulation:
         self.dem_solver = DEMSolver(self.dem_model, dt=dt_lbm / n_sub, v_max=v_max)
         self._grain_radius_si = self.dem_model.radius
         self._pos_voxelised = wp.clone(self.dem_state.position)
-        self._disp = wp.zeros(1, dtype=float, device=self.device)
+        self._revoxelise = wp.zeros(1, dtype=wp.int32, device=self.device)
 
     # ------------------------------------------------------------------ stepping
     def step(self, macro=False, timers=None):
@@ -498,47 +503,142 @@ class Simulation:
         """
         if self.fluid_model is None:
             raise SceneError("a packing scene has no fluid step")
-        psm = self.psm.arrays if self.psm is not None else None
-        moving = getattr(self, "moving", False)
-        clock = _StageClock(self.device, timers)
-        if moving:
-            st = self.dem_state
-            if self._grains_moved_far():
-                self.psm.update(st.position, st.velocity, st.angular_velocity, self._grain_radius_si, check=False)
-                wp.copy(self._pos_voxelised, st.position)
-            else:
-                # no grain moved REVOXELISE_CELLS since the last voxelisation: keep ε, refresh U_p and ω
-                self.psm.update_kinematics(st.position, st.velocity, st.angular_velocity, self._grain_radius_si)
-            clock.lap("voxelise")
-        self.fluid_solver.step(self.fluid_state, self._spare, macro=macro, psm=psm)
-        self.fluid_state, self._spare = self._spare, self.fluid_state
-        clock.lap("fluid")
-        if moving:
-            u = self.units
-            self.psm.hydrodynamic_forces(st.external_force, st.external_torque, u.force_scale, u.torque_scale)
-            clock.lap("forces")
-            for _ in range(self.dem_substeps):
-                self.dem_solver.step(st)
-            self.dem_steps += self.dem_substeps
-            clock.lap("dem")
-        self.step_count += 1
+        self._step_work(macro, _StageClock(self.device, timers))
+        self._step_books()
         for cb in self.callbacks:
             cb(self)
 
-    def _grains_moved_far(self):
-        """Has any grain moved more than REVOXELISE_CELLS cells since the last voxelisation? (one small read)"""
-        from .kernels import voxelize as vk
+    def _step_work(self, macro, clock=None):
+        """The device work of one step, with no host read: it can be captured in a graph."""
+        psm = self.psm.arrays if self.psm is not None else None
+        moving = getattr(self, "moving", False)
+        if moving:
+            st = self.dem_state
+            m = self.dem_model
+            box_lo, box_len, periodic = m._box_args()
+            self._revoxelise.zero_()
+            wp.launch(vk.moved_beyond, dim=m.count,
+                      inputs=[st.position, self._pos_voxelised, box_len, periodic, REVOXELISE_CELLS * self.units.dx],
+                      outputs=[self._revoxelise], device=self.device)
+            # a grain moved REVOXELISE_CELLS since the last voxelisation: new ε; else keep ε and
+            # refresh U_p and ω (decided on the device: a host read eagerly, a branch in a graph)
+            wp.capture_if(self._revoxelise, on_true=self._revoxelise_grains, on_false=self._refresh_kinematics)
+            if clock:
+                clock.lap("voxelise")
+        self.fluid_solver.step(self.fluid_state, self._spare, macro=macro, psm=psm)
+        self.fluid_state, self._spare = self._spare, self.fluid_state
+        if clock:
+            clock.lap("fluid")
+        if moving:
+            u = self.units
+            self.psm.hydrodynamic_forces(st.external_force, st.external_torque, u.force_scale, u.torque_scale)
+            if clock:
+                clock.lap("forces")
+            for _ in range(self.dem_substeps):
+                self.dem_solver.step(st)
+            if clock:
+                clock.lap("dem")
 
-        self._disp.zero_()
-        m = self.dem_model
-        box_lo, box_len, periodic = m._box_args()
-        wp.launch(vk.max_displacement, dim=m.count, inputs=[self.dem_state.position, self._pos_voxelised, box_len,
-                                                            periodic], outputs=[self._disp], device=self.device)
-        return float(self._disp.numpy()[0]) > REVOXELISE_CELLS * self.units.dx
-
-    def check_particles(self):
-        """A grain moving more than 0.1 cell per fluid step is an error unless the scene allows it."""
+    def _revoxelise_grains(self):
         st = self.dem_state
+        self.psm.update(st.position, st.velocity, st.angular_velocity, self._grain_radius_si, check=False)
+        wp.copy(self._pos_voxelised, st.position)
+
+    def _refresh_kinematics(self):
+        st = self.dem_state
+        self.psm.update_kinematics(st.position, st.velocity, st.angular_velocity, self._grain_radius_si)
+
+    def _step_books(self, n=1):
+        """Host counters of n steps (the work may have run from a graph)."""
+        self.step_count += n
+        if getattr(self, "moving", False):
+            self.dem_steps += n * self.dem_substeps
+
+    # ------------------------------------------------------------------ CUDA graphs
+    def graphs_active(self) -> bool:
+        """Whole steps replay from graphs: on CUDA by default (``use_graphs = None``), never with
+        per-step callbacks, and not after a capture failed."""
+        use = self.device.is_cuda if self.use_graphs is None else bool(self.use_graphs)
+        return use and not self.callbacks and self._graph_error is None and self.fluid_model is not None
+
+    def _graph_key(self, macro_last):
+        key = [id(self.fluid_state), bool(macro_last), self.fluid_solver._scalars()]
+        if getattr(self, "moving", False):
+            c = self.dem_state.contacts
+            key += [c.count.ptr, c.neighbours.ptr, c.xi.ptr, c.normal_force.ptr]
+        return tuple(key)
+
+    def _step_pair_from_graph(self, macro_last):
+        """Two steps (the fluid buffers swap twice) replayed from a graph captured on first use.
+        Returns False (and the caller steps eagerly) if capture is not possible here."""
+        key = self._graph_key(macro_last)
+        graph = self._graphs.get(key)
+        if graph is None:
+            graph = self._capture_pair(macro_last)
+            if graph is None:
+                return False
+            self._graphs[key] = graph
+        wp.capture_launch(graph)
+        self._step_books(2)
+        self.fluid_solver._steps += 2
+        if getattr(self, "moving", False):
+            st = self.dem_state
+            st.time += 2 * self.dem_substeps * self.dem_solver.dt
+            st.step_count += 2 * self.dem_substeps
+            self.psm.force_reductions += 2
+        self.graph_replays += 1
+        return True
+
+    def _capture_pair(self, macro_last):
+        moving = getattr(self, "moving", False)
+        fs = self.fluid_solver
+        books = [fs._steps]
+        if moving:
+            st = self.dem_state
+            self.dem_solver.prepare_capture(st)
+            books += [st.time, st.step_count, self.psm.force_reductions]
+        try:
+            with wp.ScopedCapture(device=self.device) as cap:
+                self._step_work(False)
+                self._step_work(macro_last)
+        except Exception as exc:  # e.g. a driver without conditional graph nodes
+            self._graph_error = f"{type(exc).__name__}: {exc}"
+            warnings.warn(f"graph capture failed, stepping without graphs: {self._graph_error}", RuntimeWarning,
+                          stacklevel=3)
+            return None
+        finally:
+            fs._steps = books[0]
+            if moving:
+                st.time, st.step_count, self.psm.force_reductions = books[1:]
+        return cap.graph
+
+    def advance(self, n):
+        """n steps, the last with the macroscopic fields written; from graphs where active."""
+        if n <= 0:
+            return
+        if not self.graphs_active() or n < 2:
+            for s in range(n):
+                self.step(macro=(s == n - 1))
+            return
+        if n % 2:
+            self.step()
+            n -= 1
+        pairs = n // 2
+        for p in range(pairs):
+            if not self._step_pair_from_graph(macro_last=(p == pairs - 1)):
+                left = 2 * (pairs - p)
+                for s in range(left):
+                    self.step(macro=(s == left - 1))
+                return
+    def check_particles(self):
+        """A grain moving more than 0.1 cell per fluid step is an error unless the scene allows it.
+
+        Also reads the flags that device-side decisions left since the last check (DEM list
+        overflow, non-finite grains, partially-saturated-cell overflow)."""
+        st = self.dem_state
+        if self.dem_solver.check_device_flags(st):
+            self._graphs.clear()  # the neighbour list grew: graphs hold the old arrays
+        self.psm.check_overflow()
         pos = st.position.numpy()
         vel = st.velocity.numpy()
         if not np.all(np.isfinite(pos)) or not np.all(np.isfinite(vel)):
@@ -622,8 +722,11 @@ class Simulation:
         change = float("nan")
         while self.step_count < max_steps:
             n = min(interval, max_steps - self.step_count)
-            for s in range(n):
-                self.step(macro=(s == n - 1))
+            if self.step_count == 0 or not self.graphs_active():
+                for s in range(n):  # the first interval eagerly: modules load, lists are built
+                    self.step(macro=(s == n - 1))
+            else:
+                self.advance(n)
             self.fluid_solver.check(self.fluid_state, step=self.step_count)
             if getattr(self, "moving", False):
                 self.check_particles()
