@@ -3,6 +3,7 @@
 Numbers are printed and returned as dicts; nothing here asserts a speed.
 """
 
+import math
 import time
 
 import numpy as np
@@ -183,3 +184,62 @@ def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, vis
         row[f"{k}_s"] = v
     rows.append(row)
     return rows
+
+
+def lattice_bed(grains, d_touch=1.0e-3, seed=0):
+    """A body-centred cubic bed of ``grains`` spheres, d uniform in [0.8, 1.0] d_touch (no overlaps;
+    porosity ≈ 0.50): a large bed for throughput benchmarks without a DEM packing run.
+    Lateral sides periodic; ``porosity`` is measured analytically over the central region."""
+    from .packing import Packing
+
+    rng = np.random.default_rng(seed)
+    a = 2.0 * d_touch / math.sqrt(3.0)  # BCC: nearest neighbours at a √3 / 2 = d_touch
+    nxy = max(2, int(round((grains / 2.0 / 1.4) ** (1.0 / 3.0))))  # the bed ~1.4x as tall as wide
+    nz = int(math.ceil(grains / (2.0 * nxy * nxy)))
+    ii = np.arange(nxy * nxy * nz)
+    ix, iy, iz = ii % nxy, (ii // nxy) % nxy, ii // (nxy * nxy)
+    corner = np.stack([ix, iy, iz], 1) * a
+    pos = np.concatenate([corner + 0.25 * a, corner + 0.75 * a])[:grains]
+    radii = 0.5 * d_touch * rng.uniform(0.8, 1.0, len(pos))
+    lo = np.zeros(3)
+    hi = np.array([nxy * a, nxy * a, nz * a + 0.5 * a])
+    region_lo, region_hi = np.array([0.0, 0.0, 0.25 * hi[2]]), np.array([hi[0], hi[1], 0.75 * hi[2]])
+    solid = 4.0 / 3.0 * math.pi * np.sum(radii**3)
+    porosity = 1.0 - solid / float(np.prod(hi - lo))
+    return Packing(positions=pos, radii=radii, box_lo=lo, box_hi=hi, periodic=(True, True, False),
+                   porosity=porosity, porosity_uncertainty=0.0, region_lo=region_lo, region_hi=region_hi,
+                   parameters={"generator": "bcc lattice (benchmark)", "grains": int(grains)})
+
+
+def bench_fluidization(grains=50_000, cells_per_diameter=8, steps=20, device=None):
+    """The fluidisation scene at size: upward flow through a ``grains``-sphere bed of free grains
+    (BCC lattice bed, n ≈ 0.5), i = 0.5.  Seconds per coupled step (graphs on CUDA, no
+    synchronisation inside), and the split voxelise / fluid / forces / DEM sub-steps from a
+    synchronised run, with the fluid stage's MLUPS and the DEM's particle-steps per second."""
+    from .scene import load_scene
+    from .simulation import Simulation
+
+    device = wp.get_device(device)
+    packing = lattice_bed(int(grains))
+    ov = [f"domain.cells_per_diameter={cells_per_diameter}", "flow.gradient_steps=[0.5]", "run.output_frames=0",
+          "domain.buffer_cells=8"]
+    t_build = time.perf_counter()
+    sim = Simulation(load_scene("fluidization", overrides=ov), device=device, packing=packing)
+    t_build = time.perf_counter() - t_build
+    t, replays, stages = _timed_steps(sim, steps)
+    cells = sim.fluid_model.cell_count
+    row = {"benchmark": "coupled_fluidization", "device": device.alias, "device_name": device.name,
+           "lattice": list(sim.shape), "cells": cells, "grains": len(packing.radii),
+           "porosity": packing.porosity, "dem_substeps": sim.dem_substeps, "seconds_per_step": t,
+           "graph_replays": replays, "lattice_mlups": cells / t / 1e6, "setup_s": t_build,
+           "psm_cells": sim.psm.entries_used(), "psm_capacity": sim.psm.capacity}
+    total = sum(stages.values())
+    for k, v in stages.items():
+        row[f"{k}_s"] = v
+        row[f"{k}_fraction"] = v / total if total > 0 else float("nan")
+    if stages.get("fluid"):
+        row["fluid_stage_mlups"] = cells / stages["fluid"] / 1e6
+    if stages.get("dem"):
+        row["dem_particle_steps_per_s"] = len(packing.radii) * sim.dem_substeps / stages["dem"]
+    row["bound_by"] = max(stages, key=stages.get) if stages else None
+    return row

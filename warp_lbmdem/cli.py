@@ -43,6 +43,14 @@ def _cmd_bench(args):
     if what in ("coupled", "all"):
         rows.extend(bench.bench_coupled(cells_per_diameter=args.cells_per_diameter, steps=args.steps,
                                         device=args.device, packing=args.packing))
+    if what in ("fluidization", "all"):
+        import warp as wp
+
+        grains = args.grains
+        if grains is None:  # the realistic size on a GPU; a CPU-sized bed otherwise
+            grains = 50_000 if wp.get_device(args.device).is_cuda else 400
+        rows.append(bench.bench_fluidization(grains=grains, cells_per_diameter=args.cells_per_diameter,
+                                             steps=args.steps, device=args.device))
     if args.json:
         print(json.dumps(rows if len(rows) > 1 else rows[0], indent=2, default=float))
     else:
@@ -58,8 +66,8 @@ def build_parser():
     s = sub.add_parser("info", help="Warp version and the devices it sees")
     s.set_defaults(func=_cmd_info)
 
-    s = sub.add_parser("bench", help="benchmarks: lbm, dem, coupled, all")
-    s.add_argument("what", choices=["lbm", "dem", "coupled", "all"])
+    s = sub.add_parser("bench", help="benchmarks: lbm, dem, coupled, fluidization, all")
+    s.add_argument("what", choices=["lbm", "dem", "coupled", "fluidization", "all"])
     s.add_argument("--cells-per-diameter", type=int, default=8, help="coupled: lattice resolution of the bed")
     s.add_argument("--packing", default=None, help="coupled: a packing .npz to reuse (default: pack one)")
     s.add_argument("--size", type=int, default=64, help="lbm: box edge in cells")
@@ -67,6 +75,8 @@ def build_parser():
     s.add_argument("--collision", choices=["bgk", "trt"], default="trt")
     s.add_argument("--precision", choices=["fp64", "fp32", "fp16"], default="fp32")
     s.add_argument("--particles", type=int, default=10000, help="dem: particle count")
+    s.add_argument("--grains", type=int, default=None,
+                   help="fluidization: grains in the bed (default 50000 on CUDA, 400 on the CPU)")
     s.add_argument("--threads", type=int, default=None, help="CPU slab threads (default: one per core)")
     s.add_argument("--device", default=None)
     s.add_argument("--json", action="store_true")

@@ -1,0 +1,32 @@
+"""The benchmarks run and report every figure they promise (speed itself is never asserted)."""
+
+import math
+
+import numpy as np
+
+from warp_lbmdem.bench import bench_fluidization, bench_lbm, lattice_bed
+from warp_lbmdem.bench_dem import bench_dem
+
+
+def test_lattice_bed_has_no_overlaps_and_the_stated_porosity():
+    pk = lattice_bed(500)
+    assert pk.count == 500
+    x, r = pk.positions, pk.radii
+    d = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=-1) - (r[:, None] + r[None, :])
+    np.fill_diagonal(d, 1.0)
+    assert d.min() >= -1e-12
+    assert 0.45 < pk.porosity < 0.65
+
+
+def test_bench_rows_are_complete():
+    r = bench_lbm(size=16, steps=4, device="cpu")
+    assert r["mlups"] > 0 and r["bytes_per_cell_update"] == 152
+    d = bench_dem(300, device="cpu", steps=20, warmup=2)
+    assert d["particle_steps_per_s"] > 0 and d["contacts_per_particle"] > 1.0
+    assert set(d["time_per_step_split_s"]) == {"neighbours", "contacts", "integrate"}
+    f = bench_fluidization(grains=120, cells_per_diameter=5, steps=2, device="cpu")
+    assert f["grains"] == 120 and f["dem_substeps"] >= 1
+    for key in ("voxelise_s", "fluid_s", "forces_s", "dem_s"):
+        assert math.isfinite(f[key]) and f[key] > 0
+    assert abs(sum(f[k] for k in f if k.endswith("_fraction")) - 1.0) < 1e-9
+    assert f["bound_by"] in ("voxelise", "fluid", "forces", "dem")
