@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# One GPU call after the warp wheel is installed in ~/site (see docs/performance.md, "GPU session").
-# usage: bash scripts/gpu_session.sh STAGE...   stages: info lbm dem coupled validate quick
-# Every stage writes its log and JSON under $OUT and is bounded by its own timeout.
+# GPU session stages, run after the warp wheel is installed in ~/site (docs/performance.md, "GPU session").
+# usage: bash scripts/gpu_session.sh STAGE...
+#   info lbm graphs dem coupled fluidization validate quick
+# Each stage logs under $OUT and has its own timeout, so a slow stage cannot cost the others' results.
 export PYTHONPATH=~/site:$PWD:$PYTHONPATH PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 L="python3 -m warp_lbmdem.cli"
@@ -10,11 +11,19 @@ for stage in "$@"; do
   case $stage in
     info) nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.sm,clocks.mem --format=csv | tee "$OUT/info.txt"
           $L info 2>&1 | tee -a "$OUT/info.txt" ;;
-    lbm) timeout 300 python3 scripts/gpu_lbm.py 256 2>&1 | tee "$OUT/lbm.log" ;;
-    dem) for n in 100000 1000000; do timeout 150 $L bench dem --particles $n --device cuda:0 --json 2>&1 | tee -a "$OUT/dem.log"; done ;;
-    coupled) timeout 200 $L bench coupled --cells-per-diameter 12 --device cuda:0 --json 2>&1 | tee "$OUT/coupled.log" ;;
-    validate) timeout ${VALIDATE_S:-540} $L validate --device cuda:0 --json "$OUT/validate_gpu.json" 2>&1 | tee "$OUT/validate.log" ;;
-    quick) timeout 300 $L validate --quick --device cuda:0 --json "$OUT/validate_quick_gpu.json" 2>&1 | tee "$OUT/validate_quick.log" ;;
+    lbm) timeout ${LBM_S:-220} python3 scripts/gpu_lbm.py 256 2>&1 | tee "$OUT/lbm.log" ;;
+    graphs) LBMDEM_TEST_DEVICE=cuda:0 timeout ${GRAPHS_S:-150} python3 -m pytest -q -p no:cacheprovider \
+              tests/test_graphs.py 2>&1 | tee "$OUT/graphs.log" ;;
+    dem) for n in 100000 1000000; do
+           timeout ${DEM_S:-90} $L bench dem --particles $n --device cuda:0 --json 2>&1 | tee -a "$OUT/dem.log"; done ;;
+    coupled) timeout ${COUPLED_S:-120} $L bench coupled --cells-per-diameter 12 --device cuda:0 --json 2>&1 \
+               | tee "$OUT/coupled.log" ;;
+    fluidization) timeout ${FLUID_S:-150} $L bench fluidization --device cuda:0 --json 2>&1 | tee "$OUT/fluidization.log" ;;
+    validate) for g in fluid dem coupling; do
+                timeout ${VALIDATE_S:-200} $L validate $g --device cuda:0 --json "$OUT/validate_$g.json" 2>&1 \
+                  | tee -a "$OUT/validate.log"; done ;;
+    quick) timeout 300 $L validate --quick --device cuda:0 --json "$OUT/validate_quick.json" 2>&1 \
+             | tee "$OUT/validate_quick.log" ;;
   esac
   echo "== stage $stage: $(( $(date +%s) - t0 )) s"
 done

@@ -2,6 +2,7 @@
 decision on the device, the fluid step, the coupled step) replay to the same numbers as the
 step-by-step host-driven path.  Warp records CPU graphs the same way, so this runs in CI."""
 
+import os
 import warnings
 
 import numpy as np
@@ -11,7 +12,15 @@ import warp as wp
 from warp_lbmdem.bench_dem import _bed
 from warp_lbmdem.dem import DEMSolver, Material, ParticleModel
 
-DEVICE = "cpu"
+DEVICE = os.environ.get("LBMDEM_TEST_DEVICE", "cpu")  # the GPU session runs these on cuda:0 too
+
+
+def _same(a, b):
+    """Bit-identical on the CPU; on CUDA atomic sums reorder, so equal to float32 rounding."""
+    if DEVICE == "cpu":
+        np.testing.assert_array_equal(a, b)
+    else:
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6 * float(np.max(np.abs(b))))
 
 
 def _dem_bed(n=120, max_neighbours=None, skin=2e-6):
@@ -45,9 +54,9 @@ def test_dem_steps_in_a_graph_match_host_driven_steps():
     rebuilds_b = b.contacts.builds - builds_b0
     assert rebuilds_a >= 3  # the grains move far enough for the decision to matter
     assert rebuilds_b == rebuilds_a
-    np.testing.assert_array_equal(b.position.numpy(), a.position.numpy())
-    np.testing.assert_array_equal(b.velocity.numpy(), a.velocity.numpy())
-    np.testing.assert_array_equal(b.contacts.xi.numpy(), a.contacts.xi.numpy())
+    _same(b.position.numpy(), a.position.numpy())
+    _same(b.velocity.numpy(), a.velocity.numpy())
+    _same(b.contacts.xi.numpy(), a.contacts.xi.numpy())
 
 
 def test_dem_overflow_inside_a_graph_is_reported_and_grown():
@@ -94,8 +103,8 @@ def test_fluid_steps_in_a_graph_match(precision):
                 solver.step(a, b)
                 solver.step(b, a, macro=True)
         results.append((a.f.numpy().astype(np.float64), a.u.numpy(), solver._seed.numpy()))
-    np.testing.assert_array_equal(results[1][0], results[0][0])
-    np.testing.assert_array_equal(results[1][1], results[0][1])
+    _same(results[1][0], results[0][0])
+    _same(results[1][1], results[0][1])
     if precision == "fp16":
         assert results[0][2][0] == 10 and np.array_equal(results[1][2], results[0][2])
 
@@ -118,10 +127,11 @@ def test_settling_sphere_from_graphs_matches_eager():
     eager, r_e = _run_sim("settling_sphere", ov, graphs=False)
     graph, r_g = _run_sim("settling_sphere", ov, graphs=True)
     assert graph.graph_replays == 50 and eager.graph_replays == 0  # intervals 2 and 3: 25 pairs each
-    assert r_g.counters == r_e.counters
+    assert r_g.counters["dem_steps"] == r_e.counters["dem_steps"]
+    assert r_g.counters["voxelisations"] == pytest.approx(r_e.counters["voxelisations"], abs=0 if DEVICE == "cpu" else 2)
     assert r_e.counters["voxelisations"] > 10
-    np.testing.assert_array_equal(graph.dem_state.position.numpy(), eager.dem_state.position.numpy())
-    np.testing.assert_array_equal(graph.fluid_state.f.numpy(), eager.fluid_state.f.numpy())
+    _same(graph.dem_state.position.numpy(), eager.dem_state.position.numpy())
+    _same(graph.fluid_state.f.numpy(), eager.fluid_state.f.numpy())
     assert graph.dem_state.step_count == eager.dem_state.step_count
     assert graph.fluid_solver.steps_done == eager.fluid_solver.steps_done == 150
 
@@ -131,5 +141,5 @@ def test_frozen_array_from_graphs_matches_eager():
     eager, r_e = _run_sim("sphere_array_sc", ov, graphs=False)
     graph, r_g = _run_sim("sphere_array_sc", ov, graphs=True)
     assert graph.graph_replays > 0
-    assert r_g.k_m_s == r_e.k_m_s
-    np.testing.assert_array_equal(graph.fluid_state.f.numpy(), eager.fluid_state.f.numpy())
+    assert r_g.k_m_s == pytest.approx(r_e.k_m_s, rel=0 if DEVICE == "cpu" else 1e-5)
+    _same(graph.fluid_state.f.numpy(), eager.fluid_state.f.numpy())
