@@ -46,11 +46,12 @@ def _cmd_bench(args):
     if what in ("fluidization", "all"):
         import warp as wp
 
-        grains = args.grains
-        if grains is None:  # the realistic size on a GPU; a CPU-sized bed otherwise
-            grains = 50_000 if wp.get_device(args.device).is_cuda else 400
-        rows.append(bench.bench_fluidization(grains=grains, cells_per_diameter=args.cells_per_diameter,
-                                             steps=args.steps, device=args.device))
+        # the realistic size on a GPU (50 k grains, 9 cells/d50: ~37 M cells); CPU-sized otherwise
+        cuda = wp.get_device(args.device).is_cuda
+        grains = args.grains if args.grains is not None else (50_000 if cuda else 400)
+        cpd = args.fluid_cells_per_diameter if args.fluid_cells_per_diameter else (9 if cuda else 6)
+        rows.append(bench.bench_fluidization(grains=grains, cells_per_diameter=cpd, steps=args.steps,
+                                             device=args.device))
     if args.json:
         print(json.dumps(rows if len(rows) > 1 else rows[0], indent=2, default=float))
     else:
@@ -77,6 +78,8 @@ def build_parser():
     s.add_argument("--particles", type=int, default=10000, help="dem: particle count")
     s.add_argument("--grains", type=int, default=None,
                    help="fluidization: grains in the bed (default 50000 on CUDA, 400 on the CPU)")
+    s.add_argument("--fluid-cells-per-diameter", type=int, default=None,
+                   help="fluidization: lattice resolution of d50 (default 9 on CUDA, 6 on the CPU)")
     s.add_argument("--threads", type=int, default=None, help="CPU slab threads (default: one per core)")
     s.add_argument("--device", default=None)
     s.add_argument("--json", action="store_true")
