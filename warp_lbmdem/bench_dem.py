@@ -64,11 +64,17 @@ def bench_dem(n_particles: int = 10_000, device=None, steps: int = 200, warmup: 
     # (chunks of `chunk` steps, the neighbour-list decision on the device)
     graphed = bool(graph and device.is_cuda)
     chunk = min(steps, 50)
+    graph_error = None
     if graphed:
         solver.prepare_capture(state)
-        with wp.ScopedCapture(device=device) as cap:
-            for _ in range(chunk):
-                solver.step(state)
+        try:
+            with wp.ScopedCapture(device=device) as cap:
+                for _ in range(chunk):
+                    solver.step(state)
+        except Exception as exc:  # reported in the row; timed without graphs
+            graph_error = f"{type(exc).__name__}: {exc}"
+            graphed = False
+    if graphed:
         run = lambda: wp.capture_launch(cap.graph)  # noqa: E731
     else:
         def run():
@@ -109,6 +115,7 @@ def bench_dem(n_particles: int = 10_000, device=None, steps: int = 200, warmup: 
         "wall_contacts": walls,
         "rebuilds": int(rebuilds),
         "graph": graphed,
+        "graph_error": graph_error,
         "time_per_step_split_s": split,
         "fraction_split": {k: v / total for k, v in split.items()} if total > 0 else {},
     }
