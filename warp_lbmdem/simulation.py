@@ -593,6 +593,7 @@ class Simulation:
         moving = getattr(self, "moving", False)
         fs = self.fluid_solver
         books = [fs._steps]
+        buffers = (self.fluid_state, self._spare)  # a failed capture may stop after one swap
         if moving:
             st = self.dem_state
             self.dem_solver.prepare_capture(st)
@@ -608,6 +609,7 @@ class Simulation:
             return None
         finally:
             fs._steps = books[0]
+            self.fluid_state, self._spare = buffers
             if moving:
                 st.time, st.step_count, self.psm.force_reductions = books[1:]
         return cap.graph
