@@ -143,3 +143,25 @@ def test_frozen_array_from_graphs_matches_eager():
     assert graph.graph_replays > 0
     assert r_g.k_m_s == pytest.approx(r_e.k_m_s, rel=0 if DEVICE == "cpu" else 1e-5)
     _same(graph.fluid_state.f.numpy(), eager.fluid_state.f.numpy())
+
+
+def test_failed_capture_warns_and_steps_without_graphs(monkeypatch):
+    import warp_lbmdem.simulation as simulation
+
+    class Broken:
+        def __init__(self, *a, **k):
+            pass
+
+        def __enter__(self):
+            raise RuntimeError("conditional graph nodes not supported (test)")
+
+        def __exit__(self, *exc):
+            return False
+
+    ov = ["domain.cells_per_diameter=8", "run.max_steps=80", "run.check_interval=40", "run.min_steps=80"]
+    eager, r_e = _run_sim("sphere_array_sc", ov, graphs=False)
+    monkeypatch.setattr(simulation.wp, "ScopedCapture", Broken)
+    with pytest.warns(RuntimeWarning, match="graph capture failed"):
+        broken, r_b = _run_sim("sphere_array_sc", ov, graphs=True)
+    assert broken.graph_replays == 0 and broken._graph_error
+    assert r_b.k_m_s == pytest.approx(r_e.k_m_s, rel=0 if DEVICE == "cpu" else 1e-5)
