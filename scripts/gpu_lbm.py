@@ -7,7 +7,7 @@ from warp_lbmdem import flows
 from warp_lbmdem.bench import bench_lbm, copy_bandwidth
 
 out = os.environ.get("OUT", ".")
-res = {"device": wp.get_device("cuda:0").name, "driver": wp.context.runtime.driver_version if hasattr(wp.context, "runtime") else None}
+res = {"device": wp.get_device("cuda:0").name}  # the driver: nvidia-smi in gpu_session.sh info
 t = time.time()
 checks = {}
 checks["poiseuille_trt_fp32"] = flows.poiseuille_plane(height=16, device="cuda:0")["l2"]

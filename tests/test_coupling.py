@@ -204,3 +204,16 @@ def test_dragged_sphere_finer_within_5_percent():
     print(f"slow drag/reference = {r['ratio']:.4f} ({r['seconds']:.0f} s)")
     assert r["drag_along"] < 0.0
     assert abs(r["ratio"] - 1.0) < 0.05
+
+
+def test_reference_tables_travel_with_the_package():
+    """The validation reads its reference CSVs from the package, not from a checkout's shared/."""
+    from pathlib import Path
+
+    import warp_lbmdem
+    from warp_lbmdem.cases_coupling import reference_dir, zick_homsy_table
+
+    d = reference_dir()
+    assert Path(warp_lbmdem.__file__).resolve().parent in d.resolve().parents or \
+        d.resolve() == Path(warp_lbmdem.__file__).resolve().parent / "data"
+    assert zick_homsy_table()[0.125] == 4.292

@@ -165,3 +165,20 @@ def test_failed_capture_warns_and_steps_without_graphs(monkeypatch):
         broken, r_b = _run_sim("sphere_array_sc", ov, graphs=True)
     assert broken.graph_replays == 0 and broken._graph_error
     assert r_b.k_m_s == pytest.approx(r_e.k_m_s, rel=0 if DEVICE == "cpu" else 1e-5)
+
+
+def test_failed_graph_instantiation_warns_and_steps_without_graphs(monkeypatch):
+    """Seen on an H100: the capture succeeded but the first launch could not instantiate it."""
+    import warp_lbmdem.simulation as simulation
+
+    def broken_launch(graph, stream=None):
+        raise RuntimeError("Graph creation error: invalid argument (test)")
+
+    ov = ["domain.cells_per_diameter=8", "run.max_steps=80", "run.check_interval=40", "run.min_steps=80"]
+    eager, r_e = _run_sim("sphere_array_sc", ov, graphs=False)
+    monkeypatch.setattr(simulation.wp, "capture_launch", broken_launch)
+    with pytest.warns(RuntimeWarning, match="graph capture failed"):
+        broken, r_b = _run_sim("sphere_array_sc", ov, graphs=True)
+    assert broken.graph_replays == 0 and "Graph creation" in broken._graph_error
+    assert broken.step_count == 80
+    assert r_b.k_m_s == pytest.approx(r_e.k_m_s, rel=0 if DEVICE == "cpu" else 1e-5)

@@ -80,7 +80,16 @@ def bench_dem(n_particles: int = 10_000, device=None, steps: int = 200, warmup: 
         def run():
             for _ in range(chunk):
                 solver.step(state)
-    run()  # warm-up of the graph
+    try:
+        run()  # warm-up; the first launch instantiates the graph and can fail there
+    except Exception as exc:
+        graph_error = f"{type(exc).__name__}: {exc}"
+        graphed = False
+
+        def run():
+            for _ in range(chunk):
+                solver.step(state)
+        run()
     wp.synchronize_device(device)
     reps = max(1, steps // chunk)
     t0 = time.perf_counter()

@@ -46,18 +46,15 @@ __all__ = [
 
 
 def reference_dir():
-    """The shared reference tables: $LBMDEM_REFERENCE_DIR, else a ``shared/reference`` folder above this file."""
+    """The reference tables: $LBMDEM_REFERENCE_DIR if set, else the copies packaged with
+    warp_lbmdem (warp_lbmdem/data, identical to the source study's shared/reference CSVs), so
+    the validation runs from an installed package on any machine."""
     import os
 
     env = os.environ.get("LBMDEM_REFERENCE_DIR")
     if env:
         return Path(env)
-    here = Path(__file__).resolve()
-    for parent in here.parents:
-        cand = parent / "shared" / "reference"
-        if cand.is_dir():
-            return cand
-    return Path("/work/shared/reference")
+    return Path(__file__).resolve().parent / "data"
 
 
 # ----------------------------------------------------------------------------- geometry

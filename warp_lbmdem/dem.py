@@ -604,11 +604,12 @@ def _rebuild(model: ParticleModel, grid, st: ParticleState):
 def _rebuild_on_device(model: ParticleModel, grid, st: ParticleState):
     """Rebuild into fixed-capacity buffers with no host read, so it can sit in a CUDA graph
     (inside ``wp.capture_if``).  Pairs beyond the capacity are counted in ``contacts.overflow``;
-    :meth:`DEMSolver.check_device_flags` reads that back at the periodic check."""
+    :meth:`DEMSolver.check_device_flags` reads that back at the periodic check.  The hash grid
+    must be built already: its radix sort cannot be captured inside a conditional node (seen
+    on an H100: "invalid device ordinal" in radix_sort_temp_size, then no graph exec)."""
     c = st.contacts
     box_lo, box_len, periodic = model._box_args()
     cnt, nb, xi = c.next_buffers()
-    grid.build(st.position, model.query_radius)
     wp.launch(
         kc.rebuild_neighbour_list,
         dim=model.count,
@@ -713,6 +714,8 @@ class DEMSolver:
             wp.launch(kc.displacement_check, dim=m.count,
                       inputs=[state.position, c.positions_at_build, 0.5 * m.skin, box_len, periodic],
                       outputs=[self._flags], device=m.device)
+            # the grid is rebuilt every step in a graph (one sort; cheap next to the contacts)
+            self.grid.build(state.position, m.query_radius)
             wp.capture_if(self._flags, on_true=_rebuild_on_device, model=m, grid=self.grid, st=state)
             return None
         if not (c.needs_rebuild or self.rebuild_every_step):

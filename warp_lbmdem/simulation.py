@@ -577,8 +577,14 @@ class Simulation:
             graph = self._capture_pair(macro_last)
             if graph is None:
                 return False
+            try:
+                wp.capture_launch(graph)  # the first launch instantiates the graph: it can fail here
+            except Exception as exc:
+                self._graph_failed(exc)
+                return False
             self._graphs[key] = graph
-        wp.capture_launch(graph)
+        else:
+            wp.capture_launch(graph)
         self._step_books(2)
         self.fluid_solver._steps += 2
         if getattr(self, "moving", False):
@@ -603,9 +609,7 @@ class Simulation:
                 self._step_work(False)
                 self._step_work(macro_last)
         except Exception as exc:  # e.g. a driver without conditional graph nodes
-            self._graph_error = f"{type(exc).__name__}: {exc}"
-            warnings.warn(f"graph capture failed, stepping without graphs: {self._graph_error}", RuntimeWarning,
-                          stacklevel=3)
+            self._graph_failed(exc)
             return None
         finally:
             fs._steps = books[0]
@@ -613,6 +617,12 @@ class Simulation:
             if moving:
                 st.time, st.step_count, self.psm.force_reductions = books[1:]
         return cap.graph
+
+    def _graph_failed(self, exc):
+        self._graph_error = f"{type(exc).__name__}: {exc}"
+        self._graphs.clear()
+        warnings.warn(f"graph capture failed, stepping without graphs: {self._graph_error}", RuntimeWarning,
+                      stacklevel=4)
 
     def advance(self, n):
         """n steps, the last with the macroscopic fields written; from graphs where active."""

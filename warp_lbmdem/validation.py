@@ -433,7 +433,7 @@ def _zick_homsy(quick, device, precision):
     out = []
     for x in r["rows"]:
         rr = row(f"zick_homsy[φ={x['phi']}]", "dimensionless drag K", x["K"], x["K_ref"],
-                 "Zick & Homsy 1982 (shared/reference/zick_homsy_sc.csv)", 0.03,
+                 "Zick & Homsy 1982 (zick_homsy_sc.csv)", 0.03,
                  settings=f"16 cells/d ({x['cells']}³), TRT τ 1, {p}")
         rr.wall_s = x["seconds"]
         out.append(rr)
