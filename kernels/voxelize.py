@@ -267,29 +267,51 @@ def hydrodynamic_force(
     py: int,
     pz: int,
     n_entries: wp.array(dtype=wp.int32),
+    chunk: int,
     force_lu: wp.array(dtype=wp.vec3),
     torque_lu: wp.array(dtype=wp.vec3),
 ):
-    """F_p = −Σ_cells B Σ_q Ω_q e_q (the fluid gained the opposite); T_p = Σ r × F (lattice units)."""
-    e, k = wp.tid()
-    if e >= n_entries[0]:
-        return
-    p = psm_particle[e, k]
-    if p < 0:
-        return
-    cell = psm_cell[e]
-    x = cell % nx
-    y = (cell / nx) % ny
-    z = cell / (nx * ny)
-    c = pos_lu[p]
-    r = wp.vec3(
-        wrap_min_image(float(x) + 0.5 - c[0], nx, px),
-        wrap_min_image(float(y) + 0.5 - c[1], ny, py),
-        wrap_min_image(float(z) + 0.5 - c[2], nz, pz),
-    )
-    f = -psm_exchange[e, k]
-    wp.atomic_add(force_lu, p, f)
-    wp.atomic_add(torque_lu, p, wp.cross(r, f))
+    """F_p = −Σ_cells B Σ_q Ω_q e_q (the fluid gained the opposite); T_p = Σ r × F (lattice units).
+
+    One thread sums ``chunk`` consecutive entries and adds a grain's running sum with one atomic
+    when the grain changes: consecutive entries are neighbouring cells, mostly of one grain, so
+    this cuts the atomics on the same few addresses by up to ``chunk``× (on an H100 the one-atomic-
+    per-entry version took 6 ms of an 11.5 ms coupled step at 50 k grains, 28 M entries)."""
+    t = wp.tid()
+    n = n_entries[0]
+    cur = int(-1)
+    fa = wp.vec3(0.0)
+    ta = wp.vec3(0.0)
+    for i in range(chunk):
+        e = t * chunk + i
+        if e < n:
+            cell = psm_cell[e]
+            x = cell % nx
+            y = (cell / nx) % ny
+            z = cell / (nx * ny)
+            for k in range(psm_particle.shape[1]):
+                p = psm_particle[e, k]
+                if p >= 0:
+                    c = pos_lu[p]
+                    r = wp.vec3(
+                        wrap_min_image(float(x) + 0.5 - c[0], nx, px),
+                        wrap_min_image(float(y) + 0.5 - c[1], ny, py),
+                        wrap_min_image(float(z) + 0.5 - c[2], nz, pz),
+                    )
+                    f = -psm_exchange[e, k]
+                    if p != cur:
+                        if cur >= 0:
+                            wp.atomic_add(force_lu, cur, fa)
+                            wp.atomic_add(torque_lu, cur, ta)
+                        cur = p
+                        fa = f
+                        ta = wp.cross(r, f)
+                    else:
+                        fa = fa + f
+                        ta = ta + wp.cross(r, f)
+    if cur >= 0:
+        wp.atomic_add(force_lu, cur, fa)
+        wp.atomic_add(torque_lu, cur, ta)
 
 
 @wp.kernel(enable_backward=False)

@@ -217,3 +217,52 @@ def test_reference_tables_travel_with_the_package():
     assert Path(warp_lbmdem.__file__).resolve().parent in d.resolve().parents or \
         d.resolve() == Path(warp_lbmdem.__file__).resolve().parent / "data"
     assert zick_homsy_table()[0.125] == 4.292
+
+
+def test_force_reduction_matches_a_direct_sum():
+    """The chunked force/torque reduction equals Σ over a grain's (cell, slot) entries, with
+    grains sharing cells and wrapping a periodic face."""
+    import numpy as np
+    import warp as wp
+
+    from warp_lbmdem import coupling
+    from warp_lbmdem.coupling import PsmLattice
+    from warp_lbmdem.lbm import FluidModel
+
+    model = FluidModel(shape=(20, 16, 18), tau=0.8, psm=True, device="cpu")
+    pos = np.array([[5.0, 8.0, 9.0], [9.5, 8.0, 9.0], [19.0, 3.0, 4.0]])
+    psm = PsmLattice(model, 3, dx=1.0, dt=1.0, max_radius_m=3.0)
+    zero = wp.zeros(3, dtype=wp.vec3, device="cpu")
+    psm.update(wp.array(pos, dtype=wp.vec3, device="cpu"), zero, zero,
+               wp.array([3.0, 2.5, 3.0], dtype=float, device="cpu"))
+    a = psm.arrays
+    n = psm.entries_used()
+    rng = np.random.default_rng(0)
+    ex = rng.normal(size=a.psm_exchange.shape + (3,)).astype(np.float32)
+    a.psm_exchange.assign(wp.array(ex, dtype=wp.vec3, device="cpu"))
+    f8, t8 = (x.numpy().copy() for x in psm.hydrodynamic_forces())
+    pid = a.psm_particle.numpy()[:n]
+    cells = a.psm_cell.numpy()[:n]
+    xyz = np.stack([cells % 20, (cells // 20) % 16, cells // 320], 1) + 0.5
+    plu = a.particle_pos.numpy()
+    f_ref = np.zeros((3, 3))
+    t_ref = np.zeros((3, 3))
+    shape = np.array([20, 16, 18])
+    for e in range(n):
+        for k in range(pid.shape[1]):
+            p = pid[e, k]
+            if p >= 0:
+                r = xyz[e] - plu[p]
+                r -= shape * np.round(r / shape)  # periodic minimum image
+                f = -ex[e, k].astype(np.float64)
+                f_ref[p] += f
+                t_ref[p] += np.cross(r, f)
+    assert (pid >= 0).sum(axis=1).max() >= 2  # some cells are shared
+    np.testing.assert_allclose(f8, f_ref, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(t8, t_ref, rtol=1e-4, atol=1e-2)
+    coupling.FORCE_CHUNK = 1
+    try:
+        f1, t1 = (x.numpy().copy() for x in psm.hydrodynamic_forces())
+    finally:
+        coupling.FORCE_CHUNK = 8
+    np.testing.assert_allclose(f1, f8, rtol=1e-4, atol=1e-3)

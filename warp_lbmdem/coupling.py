@@ -19,6 +19,8 @@ from .lbm import FluidModel, PsmCoupling
 
 __all__ = ["PsmLattice"]
 
+FORCE_CHUNK = 8  # entries summed per thread before an atomic (vk.hydrodynamic_force)
+
 wp.set_module_options({"enable_backward": False}, vk)
 
 
@@ -137,9 +139,10 @@ class PsmLattice:
         self.force_lu.zero_()
         self.torque_lu.zero_()
         nx, ny, nz, px, py, pz = self._dims
-        wp.launch(vk.hydrodynamic_force, dim=(self.capacity, PSM_SLOTS),
+        ch = FORCE_CHUNK
+        wp.launch(vk.hydrodynamic_force, dim=(self.capacity + ch - 1) // ch,
                   inputs=[a.psm_cell, a.psm_particle, a.psm_exchange, a.particle_pos, nx, ny, nz, px, py, pz,
-                          self.n_entries], outputs=[self.force_lu, self.torque_lu], device=self.device)
+                          self.n_entries, ch], outputs=[self.force_lu, self.torque_lu], device=self.device)
         self.force_reductions += 1
         if force_out is not None:
             _scale_into(self.force_lu, force_scale, force_out)
