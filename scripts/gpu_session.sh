@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
 # GPU session stages, run after the warp wheel is installed in ~/site (docs/performance.md, "GPU session").
 # usage: bash scripts/gpu_session.sh STAGE...
-#   info lbm graphs dem coupled fluidization validate quick
+#   info lbm graphs dem coupled frozen fluidization validate quick
+# A packing made on the CPU (gpu_inputs/default_packing.npz, carried) spares the GPU the packing run.
 # Each stage logs under $OUT and has its own timeout, so a slow stage cannot cost the others' results.
 export PYTHONPATH=~/site:$PWD:$PYTHONPATH PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 L="python3 -m warp_lbmdem.cli"
+PK=""; [ -f gpu_inputs/default_packing.npz ] && PK="--packing gpu_inputs/default_packing.npz"
 for stage in "$@"; do
   t0=$(date +%s)
   case $stage in
@@ -16,10 +18,12 @@ for stage in "$@"; do
               tests/test_graphs.py 2>&1 | tee "$OUT/graphs.log" ;;
     dem) for n in 100000 1000000; do
            timeout ${DEM_S:-90} $L bench dem --particles $n --device cuda:0 --json 2>&1 | tee -a "$OUT/dem.log"; done ;;
-    coupled) timeout ${COUPLED_S:-120} $L bench coupled --cells-per-diameter 12 --device cuda:0 --json 2>&1 \
+    coupled) timeout ${COUPLED_S:-120} $L bench coupled --cells-per-diameter 12 --device cuda:0 --json $PK 2>&1 \
                | tee "$OUT/coupled.log" ;;
+    frozen) timeout ${FROZEN_S:-150} $L bench coupled --bed frozen --cells-per-diameter ${FROZEN_CPD:-36} \
+              --device cuda:0 --json $PK 2>&1 | tee "$OUT/frozen.log" ;;
     fluidization) timeout ${FLUID_S:-150} $L bench fluidization --device cuda:0 --json 2>&1 | tee "$OUT/fluidization.log" ;;
-    validate) for g in fluid dem coupling; do
+    validate) for g in ${VALIDATE_GROUPS:-fluid dem coupling}; do
                 timeout ${VALIDATE_S:-200} $L validate $g --device cuda:0 --json "$OUT/validate_$g.json" 2>&1 \
                   | tee -a "$OUT/validate.log"; done ;;
     quick) timeout 300 $L validate --quick --device cuda:0 --json "$OUT/validate_quick.json" 2>&1 \

@@ -30,3 +30,19 @@ def test_bench_rows_are_complete():
         assert math.isfinite(f[key]) and f[key] > 0
     assert abs(sum(f[k] for k in f if k.endswith("_fraction")) - 1.0) < 1e-9
     assert f["bound_by"] in ("voxelise", "fluid", "forces", "dem")
+
+
+def test_bench_coupled_rows():
+    """Frozen-bed row (fluid updates against the empty box of as many cells) and moving-bed
+    row (the split), on a given packing; ``bed`` picks the rows."""
+    from warp_lbmdem.bench import bench_coupled
+
+    pk = lattice_bed(60)
+    rows = bench_coupled(cells_per_diameter=5, steps=2, device="cpu", packing=pk)
+    assert [r["benchmark"] for r in rows] == ["coupled_frozen", "coupled_moving"]
+    fz, mv = rows
+    assert 0 < fz["fluid_cells"] < fz["cells"] and fz["empty_box_mlups"] > 0
+    assert math.isclose(fz["fluid_fraction_of_empty_box"], fz["fluid_mlups"] / fz["empty_box_mlups"])
+    assert mv["dem_substeps"] >= 1 and all(mv[f"{k}_s"] > 0 for k in ("fluid", "dem"))
+    only = bench_coupled(cells_per_diameter=5, steps=2, device="cpu", packing=pk, bed="frozen")
+    assert [r["benchmark"] for r in only] == ["coupled_frozen"]

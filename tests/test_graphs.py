@@ -182,3 +182,24 @@ def test_failed_graph_instantiation_warns_and_steps_without_graphs(monkeypatch):
     assert broken.graph_replays == 0 and "Graph creation" in broken._graph_error
     assert broken.step_count == 80
     assert r_b.k_m_s == pytest.approx(r_e.k_m_s, rel=0 if DEVICE == "cpu" else 1e-5)
+
+
+def test_dem_advance_replays_graphs_like_run():
+    """DEMSolver.advance (graph chunks, used by packing and bench dem) = step-by-step run,
+    with the host clock and step count kept; a material change makes a new graph."""
+    model, a = _dem_bed()
+    b = a.copy()
+    solver_a, solver_b = DEMSolver(model, v_max=2.0), DEMSolver(model, v_max=2.0)
+    solver_a.run(a, 65)
+    solver_b.advance(b, 65, graphs=True, chunk=20)  # 3 replays + 5 eager steps
+    solver_b.advance(b, 40, graphs=True, chunk=20)  # the cached graph, 2 replays
+    solver_a.run(a, 40)
+    assert len(solver_b._graphs) == 1 and not solver_b._graph_broken
+    assert b.step_count == a.step_count == 105
+    assert abs(b.time - a.time) < 1e-12 * max(a.time, 1.0)
+    _same(b.position.numpy(), a.position.numpy())
+    _same(b.contacts.xi.numpy(), a.contacts.xi.numpy())
+    graph = next(iter(solver_b._graphs.values()))[0]
+    model.set_material(model.material)
+    solver_b.advance(b, 20, graphs=True, chunk=20)
+    assert next(iter(solver_b._graphs.values()))[0] is not graph

@@ -144,7 +144,7 @@ def _timed_steps(sim, steps):
     return t, replays, {k: v / n_split for k, v in timers.items()}
 
 
-def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, viscosity=5e-5):
+def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, viscosity=5e-5, bed="both"):
     """Packed bed (the default scene's 300-grain sand, n = 0.40): two rows.
 
     frozen: fluid-only path around a frozen bed — fluid-cell updates per second (cells wholly
@@ -152,38 +152,58 @@ def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, vis
     moving: the fully coupled loop on the same bed — seconds per fluid step split into
     voxelise, fluid, forces and DEM sub-steps.  The fluid viscosity is raised (``viscosity``)
     so that the moving bed runs at the physical head without gradient scaling.
+    ``bed``: "both", "frozen" or "moving" (which rows to run).
     """
+    if bed not in ("both", "frozen", "moving"):
+        raise ValueError(f"bench coupled: bed must be 'both', 'frozen' or 'moving', got {bed!r}")
     from .packing import Packing
     from .scene import load_scene
-    from .simulation import Simulation
 
     device = wp.get_device(device)
     if isinstance(packing, str):
         packing = Packing.load(packing)
     common = [f"domain.cells_per_diameter={cells_per_diameter}", f"fluid.kinematic_viscosity_m2_s={viscosity}"]
     rows = []
-    sim = Simulation(load_scene("default", overrides=common), device=device, packing=packing)
+    if bed != "moving":
+        rows.append(_bench_frozen(load_scene("default", overrides=common), device, packing, steps))
+        packing = packing or rows[-1].pop("_packing")
+    if bed != "frozen":
+        rows.append(_bench_moving(load_scene("default", overrides=common + ["particles.frozen=false"]), device,
+                                  packing, steps))
+    for r in rows:
+        r.pop("_packing", None)
+    return rows
+
+
+def _bench_frozen(scene, device, packing, steps):
+    from .simulation import Simulation
+
+    sim = Simulation(scene, device=device, packing=packing)
     packing = sim.packing
-    t, replays, stages = _timed_steps(sim, steps)
+    t, replays, _ = _timed_steps(sim, steps)
     cells = sim.fluid_model.cell_count
     fluid_cells = int(cells - sim.fluid_model.solid.sum())
     empty = bench_lbm(size=int(round(cells ** (1 / 3))), steps=steps, device=device)
-    rows.append({"benchmark": "coupled_frozen", "device": device.alias, "lattice": list(sim.shape), "cells": cells,
-                 "fluid_cells": fluid_cells, "grains": len(packing.radii), "seconds_per_step": t,
-                 "fluid_mlups": fluid_cells / t / 1e6, "lattice_mlups": cells / t / 1e6,
-                 "empty_box_mlups": empty["mlups"], "fraction_of_empty_box": cells / t / 1e6 / empty["mlups"],
-                 "fluid_fraction_of_empty_box": fluid_cells / t / 1e6 / empty["mlups"],
-                 "graph_replays": replays})
-    sim2 = Simulation(load_scene("default", overrides=common + ["particles.frozen=false"]), device=device,
-                      packing=packing)
+    return {"benchmark": "coupled_frozen", "device": device.alias, "device_name": device.name,
+            "lattice": list(sim.shape), "cells": cells, "fluid_cells": fluid_cells, "grains": len(packing.radii),
+            "seconds_per_step": t, "fluid_mlups": fluid_cells / t / 1e6, "lattice_mlups": cells / t / 1e6,
+            "empty_box_mlups": empty["mlups"], "fraction_of_empty_box": cells / t / 1e6 / empty["mlups"],
+            "fluid_fraction_of_empty_box": fluid_cells / t / 1e6 / empty["mlups"],
+            "graph_replays": replays, "_packing": packing}
+
+
+def _bench_moving(scene, device, packing, steps):
+    from .simulation import Simulation
+
+    sim2 = Simulation(scene, device=device, packing=packing)
+    cells = sim2.fluid_model.cell_count
     t2, replays2, stages2 = _timed_steps(sim2, max(2, steps // 2))
-    row = {"benchmark": "coupled_moving", "device": device.alias, "lattice": list(sim2.shape), "cells": cells,
-           "grains": len(packing.radii), "dem_substeps": sim2.dem_substeps, "seconds_per_step": t2,
+    row = {"benchmark": "coupled_moving", "device": device.alias, "device_name": device.name, "lattice": list(sim2.shape), "cells": cells,
+           "grains": len(sim2.packing.radii), "dem_substeps": sim2.dem_substeps, "seconds_per_step": t2,
            "graph_replays": replays2, "seconds_per_step_synchronised_split": sum(stages2.values())}
     for k, v in stages2.items():
         row[f"{k}_s"] = v
-    rows.append(row)
-    return rows
+    return row
 
 
 def lattice_bed(grains, d_touch=1.0e-3, seed=0):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 
 import numpy as np
 import warp as wp
@@ -61,44 +62,20 @@ def bench_dem(n_particles: int = 10_000, device=None, steps: int = 200, warmup: 
     wp.synchronize_device(device)
     builds0 = state.contacts.builds
     # headline: no synchronisation inside the loop; on CUDA the steps replay from a graph
-    # (chunks of `chunk` steps, the neighbour-list decision on the device)
+    # (DEMSolver.advance: chunks of `chunk` steps, the neighbour-list decision on the device)
     graphed = bool(graph and device.is_cuda)
     chunk = min(steps, 50)
-    graph_error = None
-    if graphed:
-        solver.prepare_capture(state)
-        try:
-            with wp.ScopedCapture(device=device) as cap:
-                for _ in range(chunk):
-                    solver.step(state)
-        except Exception as exc:  # reported in the row; timed without graphs
-            graph_error = f"{type(exc).__name__}: {exc}"
-            graphed = False
-    if graphed:
-        run = lambda: wp.capture_launch(cap.graph)  # noqa: E731
-    else:
-        def run():
-            for _ in range(chunk):
-                solver.step(state)
-    try:
-        run()  # warm-up; the first launch instantiates the graph and can fail there
-    except Exception as exc:
-        graph_error = f"{type(exc).__name__}: {exc}"
-        graphed = False
-
-        def run():
-            for _ in range(chunk):
-                solver.step(state)
-        run()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        solver.advance(state, chunk, graphs=graphed, chunk=chunk)  # warm-up: capture, first launch
+    graph_error = next((str(w.message) for w in caught if "graph" in str(w.message)), None)
+    graphed = graphed and not solver._graph_broken
     wp.synchronize_device(device)
     reps = max(1, steps // chunk)
     t0 = time.perf_counter()
-    for _ in range(reps):
-        run()
+    solver.advance(state, reps * chunk, graphs=graphed, chunk=chunk)
     wp.synchronize_device(device)
     wall_time = time.perf_counter() - t0
-    if graphed:
-        solver.check_device_flags(state)
     rebuilds = state.contacts.builds - builds0
     steps_timed = reps * chunk
     # split: a second, shorter run with a synchronisation around each stage (slower in total)

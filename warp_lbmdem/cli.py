@@ -42,7 +42,7 @@ def _cmd_bench(args):
         rows.append(bench_dem(args.particles, device=args.device))
     if what in ("coupled", "all"):
         rows.extend(bench.bench_coupled(cells_per_diameter=args.cells_per_diameter, steps=args.steps,
-                                        device=args.device, packing=args.packing))
+                                        device=args.device, packing=args.packing, bed=args.bed))
     if what in ("fluidization", "all"):
         import warp as wp
 
@@ -71,6 +71,8 @@ def build_parser():
     s.add_argument("what", choices=["lbm", "dem", "coupled", "fluidization", "all"])
     s.add_argument("--cells-per-diameter", type=int, default=8, help="coupled: lattice resolution of the bed")
     s.add_argument("--packing", default=None, help="coupled: a packing .npz to reuse (default: pack one)")
+    s.add_argument("--bed", choices=["both", "frozen", "moving"], default="both",
+                   help="coupled: run the frozen-bed row, the moving-bed row, or both")
     s.add_argument("--size", type=int, default=64, help="lbm: box edge in cells")
     s.add_argument("--steps", type=int, default=20)
     s.add_argument("--collision", choices=["bgk", "trt"], default="trt")

@@ -348,6 +348,7 @@ class ParticleModel:
         Walls without their own material follow it. Returns the previous material."""
         old = self.material
         self.material = material
+        self.material_version = getattr(self, "material_version", 0) + 1  # graphs hold the old parameters
         e_star, g_star = effective_moduli(material, material)
         p = kc.ContactParams()
         p.e_star = e_star
@@ -662,6 +663,9 @@ class DEMSolver:
         self._flags = wp.zeros(2, dtype=wp.int32, device=model.device)
         self.rebuild_every_step = False  # force a rebuild each step (testing)
         self._torque_scratch = None
+        self._graphs = {}  # advance(): key -> captured chunk of steps
+        self._graph_cached = None
+        self._graph_broken = False
 
     def _check_dt(self, dt):
         m = self.model
@@ -854,3 +858,65 @@ class DEMSolver:
         for _ in range(int(steps)):
             self.step(state, dt=dt)
         return state
+
+    def advance(self, state: ParticleState, steps: int, graphs: bool | None = None, chunk: int = 50) -> ParticleState:
+        """``steps`` in-place steps of ``state`` at the default dt with no host read inside.
+
+        With graphs (None: on CUDA), ``chunk`` steps are captured once per (state, material,
+        dt) and replayed; the neighbour-list decision stays on the device and the device
+        flags (non-finite particle, list overflow) are read once at the end. A capture or
+        first launch that fails warns and the steps run eagerly. Same numbers as ``run``."""
+        steps = int(steps)
+        use = wp.get_device(self.model.device).is_cuda if graphs is None else bool(graphs)
+        chunk = max(1, min(int(chunk), steps))
+        done = 0
+        if use and not self._graph_broken and steps >= chunk:
+            graph = self._graph_for(state, chunk)  # a fresh capture replays once (its first launch)
+            if graph is not None:
+                done = chunk if graph is not self._graph_cached else 0
+                self._graph_cached = graph
+                while steps - done >= chunk:
+                    wp.capture_launch(graph)
+                    done += chunk
+                    state.time += chunk * self.dt
+                    state.step_count += chunk
+                if self.check_device_flags(state):
+                    self._graphs.clear()  # the list grew: the graphs hold the old one
+                    self._graph_cached = None
+        for _ in range(steps - done):
+            self.step(state)
+        return state
+
+    def _graph_for(self, state, chunk):
+        """The graph of ``chunk`` steps of ``state``; a new one has been launched once (its
+        first launch instantiates it and can fail: then None, and the solver steps eagerly)."""
+        m = self.model
+        key = (id(state), id(state.contacts), m.material_version, chunk, self.dt, state.contacts.capacity)
+        if key in self._graphs and self._graphs[key][1] is state:
+            return self._graphs[key][0]
+        self._graphs.clear()  # one live graph: states and materials change between packing passes
+        self._graph_cached = None
+        self.prepare_capture(state)
+        t, n = state.time, state.step_count
+        try:
+            with wp.ScopedCapture(device=m.device) as cap:
+                for _ in range(chunk):
+                    self.step(state)
+        except Exception as exc:  # noqa: BLE001 - any capture failure means: step eagerly
+            state.time, state.step_count = t, n
+            return self._graph_failed(exc)
+        state.time, state.step_count = t, n
+        try:
+            wp.capture_launch(cap.graph)
+        except Exception as exc:  # noqa: BLE001
+            return self._graph_failed(exc)
+        state.time += chunk * self.dt
+        state.step_count += chunk
+        self._graphs[key] = (cap.graph, state)  # holding the state keeps its id (the key) unique
+        return cap.graph
+
+    def _graph_failed(self, exc):
+        warnings.warn(f"DEM steps could not be captured in a graph ({type(exc).__name__}: {exc}); "
+                      "stepping without graphs", RuntimeWarning, stacklevel=3)
+        self._graph_broken = True
+        return None

@@ -272,8 +272,7 @@ class _Depositor:
     def _settle(self, state, min_time=0.0):
         t = 0.0
         while True:
-            for _ in range(self.check_every):
-                self.solver.step(state)
+            self.solver.advance(state, self.check_every)  # on CUDA: graph replays, one read per check
             self.steps += self.check_every
             t += self.check_every * self.solver.dt
             ke = state.kinetic_energy()
