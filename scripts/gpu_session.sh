@@ -16,7 +16,7 @@ for stage in "$@"; do
     lbm) timeout ${LBM_S:-220} python3 scripts/gpu_lbm.py 256 2>&1 | tee "$OUT/lbm.log" ;;
     graphs) LBMDEM_TEST_DEVICE=cuda:0 timeout ${GRAPHS_S:-150} python3 -m pytest -q -p no:cacheprovider \
               tests/test_graphs.py 2>&1 | tee "$OUT/graphs.log" ;;
-    dem) for n in 100000 1000000; do
+    dem) for n in ${DEM_N:-100000 1000000}; do
            timeout ${DEM_S:-90} $L bench dem --particles $n --device cuda:0 --json 2>&1 | tee -a "$OUT/dem.log"; done ;;
     coupled) timeout ${COUPLED_S:-120} $L bench coupled --cells-per-diameter 12 --device cuda:0 --json $PK 2>&1 \
                | tee "$OUT/coupled.log" ;;
