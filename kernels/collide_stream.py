@@ -38,6 +38,39 @@ PSM_SLOTS = 4  # particles that may share one partially saturated cell
 _DTYPES = {"fp16": wp.float16, "fp32": wp.float32, "fp64": wp.float64}
 
 
+# flags of cells covered by moving grains (StepConfig.moving_solid); 1 is a fixed bounce-back node
+COVERED = 2  # a placeholder inside a grain (moving bounce-back node for its neighbours)
+NEWLY_COVERED = 4  # covered since the last fluid step: the fluid content goes to the grain
+NEWLY_UNCOVERED = 5  # uncovered since the last fluid step: the placeholder becomes fluid
+
+
+@wp.func
+def grain_velocity_at(pt: wp.vec3, p: int, pos: wp.array(dtype=wp.vec3), vel: wp.array(dtype=wp.vec3),
+                      omega: wp.array(dtype=wp.vec3), nx: int, ny: int, nz: int, px: int, py: int,
+                      pz: int) -> wp.vec3:
+    """U_p + ω × r of grain p at the lattice point pt (minimum image on periodic axes)."""
+    r = pt - pos[p]
+    r = wp.vec3(wrap_min_image(r[0], nx, px), wrap_min_image(r[1], ny, py), wrap_min_image(r[2], nz, pz))
+    return vel[p] + wp.cross(omega[p], r)
+
+
+@wp.func
+def claim_slot(psm_particle: wp.array2d(dtype=wp.int32), entry: int, p: int) -> int:
+    """The slot of grain p in a cell's entry, taking a free one (ε stays 0) if it has none; -1 if full."""
+    if p < 0:
+        return -1
+    free = int(-1)
+    for k in range(psm_particle.shape[1]):
+        q = psm_particle[entry, k]
+        if q == p:
+            return k
+        if q < 0 and free < 0:
+            free = k
+    if free >= 0:
+        psm_particle[entry, free] = p
+    return free
+
+
 @dataclass(frozen=True)
 class StepConfig:
     """Everything the fused kernel is specialised on (hashable; one compiled kernel each)."""
@@ -54,6 +87,7 @@ class StepConfig:
     psm_weighting: str = "nt"  # nt: B(eps, tau) of Noble & Torczynski; epsilon: B = eps
     psm_omega: str = "particle"  # particle: f_-i^eq(rho, U_p); source: f_-i^eq(rho, u_f)
     macro: bool = False  # write rho and u of every cell
+    moving_solid: bool = False  # flags 2/4/5 mark cells covered by moving grains (moving bounce-back nodes)
 
     @property
     def storage_dtype(self):
@@ -81,7 +115,8 @@ def make_step_kernel(cfg: StepConfig):
     BCA = cfg.bc_axis
     BC_LOW = cfg.bc_low if BCA >= 0 else "none"
     BC_HIGH = cfg.bc_high if BCA >= 0 else "none"
-    SOLID = cfg.solid
+    MOVING = cfg.moving_solid and cfg.psm
+    SOLID = cfg.solid or MOVING
     FORCE = cfg.force
     PSM = cfg.psm
     NT = cfg.psm_weighting == "nt"
@@ -177,11 +212,50 @@ def make_step_kernel(cfg: StepConfig):
         tz, y, x = wp.tid()
         z = tz + z0
         cell = (z * ny + y) * nx + x
+        fl = wp.uint8(0)
         if wp.static(SOLID):
-            if flags[cell] != wp.uint8(0):
+            fl = flags[cell]
+            skip = fl != wp.uint8(0)
+            if wp.static(MOVING):
+                skip = fl == wp.uint8(1)
+            if skip:
                 if wp.static(MACRO):
                     rho_out[cell] = C(1.0)
                     u_out[cell] = V3()
+                return
+        if wp.static(MOVING):
+            if fl == wp.uint8(2) or fl == wp.uint8(4):
+                # a cell wholly inside a moving grain: not fluid.  Its populations are a
+                # placeholder at equilibrium with the grain's velocity, keeping the mass of the
+                # fluid it swallowed; the fluid beside it sees a moving bounce-back wall.  When it
+                # is newly covered the fluid's momentum in it goes to the grain.
+                e0 = psm_index[cell]
+                p0 = psm_particle[e0, 0]
+                centre0 = wp.vec3(float(x) + 0.5, float(y) + 0.5, float(z) + 0.5)
+                vp0 = grain_velocity_at(centre0, p0, particle_pos, particle_vel, particle_omega, nx, ny, nz,
+                                        wp.static(int(PX)), wp.static(int(PY)), wp.static(int(PZ)))
+                vq = V3(C(vp0[0]), C(vp0[1]), C(vp0[2]))
+                d0 = C(0.0)
+                j0 = V3()
+                for q in range(Q):
+                    fq = C(f_in[q, cell])
+                    d0 += fq
+                    j0 = j0 + V3(fq * C(wp.static(float(E[q][0]))), fq * C(wp.static(float(E[q][1]))),
+                                 fq * C(wp.static(float(E[q][2]))))
+                r0 = C(1.0) + d0
+                vsq = C(1.5) * wp.dot(vq, vq)
+                for q in range(Q):
+                    eu0 = C(wp.static(float(E[q][0]))) * vq[0] + C(wp.static(float(E[q][1]))) * vq[1] + \
+                        C(wp.static(float(E[q][2]))) * vq[2]
+                    f_out[q, cell] = S(C(wp.static(W[q])) * (d0 + r0 * (C(3.0) * eu0 + C(4.5) * eu0 * eu0 - vsq)))
+                for k in range(K):
+                    psm_exchange[e0, k] = wp.vec3()
+                if fl == wp.uint8(4):
+                    psm_exchange[e0, 0] = wp.vec3(-float(j0[0]), -float(j0[1]), -float(j0[2]))
+                    flags[cell] = wp.uint8(2)
+                if wp.static(MACRO):
+                    rho_out[cell] = r0
+                    u_out[cell] = vq
                 return
         # neighbour coordinates; -1 marks "outside" on a non-periodic axis
         xm = x - 1
@@ -208,6 +282,10 @@ def make_step_kernel(cfg: StepConfig):
 
         g = V19()
         mem = V3()
+        link_p0 = int(-1)  # up to two grains whose moving walls this cell's links hit
+        link_p1 = int(-1)
+        link_m0 = V3()
+        link_m1 = V3()
         for q in range(Q):
             sx = x
             sy = y
@@ -242,10 +320,43 @@ def make_step_kernel(cfg: StepConfig):
                     bounce = bounce or sz < 0
             if not unknown:
                 src = (sz * ny + sy) * nx + sx
+                moving_wall = False
                 if wp.static(SOLID and q != 0):
                     if not bounce:
-                        bounce = flags[src] != wp.uint8(0)
-                if bounce:
+                        fs = flags[src]
+                        if wp.static(MOVING):
+                            moving_wall = fs == wp.uint8(2) or fs == wp.uint8(4)
+                            bounce = fs == wp.uint8(1)
+                        else:
+                            bounce = fs != wp.uint8(0)
+                if wp.static(MOVING and q != 0):
+                    if moving_wall:
+                        # moving bounce-back (Ladd 1994) at the link's midpoint, velocity of the grain
+                        # that covers the source node; 2 (f - w) + 6 w e.U_w along e_q goes to that grain
+                        es = psm_index[src]
+                        pw = psm_particle[es, 0]
+                        mid = wp.vec3(float(x) + 0.5 - 0.5 * float(wp.static(E[q][0])),
+                                      float(y) + 0.5 - 0.5 * float(wp.static(E[q][1])),
+                                      float(z) + 0.5 - 0.5 * float(wp.static(E[q][2])))
+                        uw = grain_velocity_at(mid, pw, particle_pos, particle_vel, particle_omega, nx, ny, nz,
+                                               wp.static(int(PX)), wp.static(int(PY)), wp.static(int(PZ)))
+                        euw = C(wp.static(float(E[q][0])) * uw[0] + wp.static(float(E[q][1])) * uw[1] +
+                                wp.static(float(E[q][2])) * uw[2])
+                        fo = C(f_in[wp.static(OPP[q]), cell])
+                        g[q] = fo + C(wp.static(6.0 * W[q])) * euw
+                        # without the ambient part 2 w e_q: it sums to zero over a grain's closed
+                        # surface, but not where touching grains hide links from each other, where it
+                        # would press them together with the lattice's ambient pressure ρ0/3
+                        fb = C(2.0) * fo + C(wp.static(6.0 * W[q])) * euw
+                        dl = V3(fb * C(wp.static(float(E[q][0]))), fb * C(wp.static(float(E[q][1]))),
+                                fb * C(wp.static(float(E[q][2]))))
+                        if link_p0 < 0 or link_p0 == pw:
+                            link_p0 = pw
+                            link_m0 = link_m0 + dl
+                        else:
+                            link_p1 = pw
+                            link_m1 = link_m1 + dl
+                if bounce and not moving_wall:
                     g[q] = C(f_in[wp.static(OPP[q]), cell])
                     if wp.static(SOLID and PSM and q != 0):
                         # link to a node wholly inside a grain: the bounce gives the fluid
@@ -253,7 +364,7 @@ def make_step_kernel(cfg: StepConfig):
                         fb = C(2.0) * (g[q] + C(wp.static(W[q])))
                         mem = mem + V3(fb * C(wp.static(float(E[q][0]))), fb * C(wp.static(float(E[q][1]))),
                                        fb * C(wp.static(float(E[q][2]))))
-                else:
+                if not bounce and not moving_wall:
                     g[q] = C(f_in[q, src])
 
         # Zou-He faces
@@ -388,6 +499,27 @@ def make_step_kernel(cfg: StepConfig):
 
         if wp.static(PSM):
             if entry >= 0:
+                s0 = int(-1)
+                s1 = int(-1)
+                sr = int(-1)
+                jr = V3()
+                if wp.static(MOVING):
+                    # the moving walls' link momenta go to their grains' slots (a grain with no
+                    # slot here gets one, ε = 0: it only carries the exchange)
+                    s0 = claim_slot(psm_particle, entry, link_p0)
+                    s1 = claim_slot(psm_particle, entry, link_p1)
+                    if fl == wp.uint8(5):
+                        # the placeholder's content becomes fluid: the grain gives up its momentum
+                        for q in range(Q):
+                            fq = C(f_in[q, cell])
+                            jr = jr + V3(fq * C(wp.static(float(E[q][0]))), fq * C(wp.static(float(E[q][1]))),
+                                         fq * C(wp.static(float(E[q][2]))))
+                        big = float(-1.0)
+                        for k in range(K):
+                            if psm_particle[entry, k] >= 0 and psm_eps[entry, k] > big:
+                                big = psm_eps[entry, k]
+                                sr = k
+                        flags[cell] = wp.uint8(0)
                 for k in range(K):
                     bk = b_slot[k]
                     mx = C(0.0)
@@ -437,6 +569,19 @@ def make_step_kernel(cfg: StepConfig):
                         mx += mem[0] * sh
                         my += mem[1] * sh
                         mz += mem[2] * sh
+                    if wp.static(MOVING):
+                        if k == s0:
+                            mx += link_m0[0]
+                            my += link_m0[1]
+                            mz += link_m0[2]
+                        if k == s1:
+                            mx += link_m1[0]
+                            my += link_m1[1]
+                            mz += link_m1[2]
+                        if k == sr:
+                            mx += jr[0]
+                            my += jr[1]
+                            mz += jr[2]
                     psm_exchange[entry, k] = wp.vec3(float(mx), float(my), float(mz))
                 if b_total >= C(1.0):
                     # a cell wholly inside grains: the undamped swap of the Omega term lets the
@@ -453,8 +598,16 @@ def make_step_kernel(cfg: StepConfig):
                     dmom = ubar * rho - V3(jx, jy, jz)
                     for k in range(K):
                         share = b_slot[k] / b_total
-                        psm_exchange[entry, k] = wp.vec3(float(dmom[0] * share), float(dmom[1] * share),
-                                                         float(dmom[2] * share))
+                        # the reset's momentum plus what the links gave the pulled populations
+                        xch = (dmom + mem) * share
+                        if wp.static(MOVING):
+                            if k == s0:
+                                xch = xch + link_m0
+                            if k == s1:
+                                xch = xch + link_m1
+                            if k == sr:
+                                xch = xch + jr
+                        psm_exchange[entry, k] = wp.vec3(float(xch[0]), float(xch[1]), float(xch[2]))
 
         if wp.static(FP16):
             # stochastic rounding: a uniform dither of one fp16 ulp before round-to-nearest makes

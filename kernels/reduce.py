@@ -37,7 +37,14 @@ def total_mass_momentum(
     """out += (Σ ρ, Σ ρu) over fluid cells, in float64 (populations stored as f - w)."""
     i = wp.tid()
     if use_flags != 0:
-        if flags[i] != wp.uint8(0):
+        # fluid cells: flag 0, and 4 (covered by a moving grain since the last step: its fluid
+        # goes to the grain in the next step); not 1 (fixed solid), 2 (placeholder inside a
+        # moving grain), 5 (a placeholder that becomes fluid in the next step)
+        fl = flags[i]
+        if use_flags == 2:  # with the placeholders (their mass is the fluid they swallowed)
+            if fl == wp.uint8(1):
+                return
+        elif fl != wp.uint8(0) and fl != wp.uint8(4):
             return
     m = wp.float64(0.0)
     jx = wp.float64(0.0)

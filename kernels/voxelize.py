@@ -355,3 +355,85 @@ def moved_beyond(
                 d[a] = d[a] + box_len[a]
     if wp.dot(d, d) > threshold * threshold:
         flag[0] = 1
+
+
+@wp.kernel(enable_backward=False)
+def update_covered_flags(
+    n_entries: wp.array(dtype=wp.int32),
+    psm_cell: wp.array(dtype=wp.int32),
+    psm_index: wp.array(dtype=wp.int32),
+    psm_particle: wp.array2d(dtype=wp.int32),
+    psm_eps: wp.array2d(dtype=float),
+    full: float,
+    nx: int,
+    ny: int,
+    nz: int,
+    px: int,
+    py: int,
+    pz: int,
+    flags: wp.array(dtype=wp.uint8),
+):
+    """After a voxelisation of moving grains: a cell with Σε ≥ ``full`` (the frozen path's rule
+    for bounce-back nodes) is covered, provided that each of its 18 neighbours has an entry (the
+    fluid beside it needs one for the link momentum; sub-sampling can fill a cell whose corner
+    neighbour misses the sphere).  Flags of collide_stream: 2 placeholder, 4 newly covered,
+    5 newly uncovered; 1 (fixed solid) is never touched.  The grain with the largest ε goes
+    to slot 0 (the fluid kernel takes the wall velocity from it)."""
+    e = wp.tid()
+    if e >= n_entries[0]:
+        return
+    cell = psm_cell[e]
+    f = flags[cell]
+    if f == wp.uint8(1):
+        return
+    eps = float(0.0)
+    big = float(-1.0)
+    first = int(0)
+    for k in range(psm_particle.shape[1]):
+        if psm_particle[e, k] >= 0:
+            eps += psm_eps[e, k]
+            if psm_eps[e, k] > big:
+                big = psm_eps[e, k]
+                first = k
+    covered = eps >= full
+    if covered:
+        x = cell % nx
+        y = (cell / nx) % ny
+        z = cell / (nx * ny)
+        for dz in range(-1, 2):
+            for dy in range(-1, 2):
+                for dx in range(-1, 2):
+                    if dx * dx + dy * dy + dz * dz > 0 and dx * dx + dy * dy + dz * dz < 3:
+                        i = wrap_index(x + dx, nx, px)
+                        j = wrap_index(y + dy, ny, py)
+                        k2 = wrap_index(z + dz, nz, pz)
+                        if i >= 0 and j >= 0 and k2 >= 0:
+                            if psm_index[(k2 * ny + j) * nx + i] < 0:
+                                covered = False
+    if covered:
+        if first != 0:
+            p0 = psm_particle[e, 0]
+            e0 = psm_eps[e, 0]
+            psm_particle[e, 0] = psm_particle[e, first]
+            psm_eps[e, 0] = psm_eps[e, first]
+            psm_particle[e, first] = p0
+            psm_eps[e, first] = e0
+        if f == wp.uint8(0):
+            flags[cell] = wp.uint8(4)
+        if f == wp.uint8(5):
+            flags[cell] = wp.uint8(2)  # its placeholder was not released yet
+    else:
+        if f == wp.uint8(2):
+            flags[cell] = wp.uint8(5)
+        if f == wp.uint8(4):
+            flags[cell] = wp.uint8(0)  # its fluid was not swallowed yet
+
+
+@wp.kernel(enable_backward=False)
+def release_stale_flags(psm_index: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.uint8)):
+    """Covered-cell flags of cells that left the partially saturated list (a grain moved a
+    whole cell between voxelisations) go back to fluid."""
+    c = wp.tid()
+    f = flags[c]
+    if f > wp.uint8(1) and psm_index[c] < 0:
+        flags[c] = wp.uint8(0)

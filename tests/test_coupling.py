@@ -142,6 +142,21 @@ def test_momentum_fluid_plus_free_particle_conserved(precision, tol):
     assert r["max_rel_drift"] < tol
 
 
+@pytest.mark.parametrize("variant", ["source", "particle"])
+def test_momentum_and_mass_conserved_with_moving_bounce_back_interiors(variant):
+    # particles.interior = "bounce_back" (the Simulation default for moving grains): cells wholly
+    # inside the sphere are moving bounce-back nodes.  Link momentum 2 f + 6 w e.U_w, the fluid
+    # a newly covered cell swallows and the placeholder a newly uncovered cell releases all go to
+    # the grain, so fluid + particle keep their momentum; fluid + placeholders keep their mass.
+    # Measured (fp64, 500 steps): drift 1.7e-9 (source) / 3.6e-9 (particle), mass 6e-15; stable.
+    r = cc.momentum_exchange_conservation(box=16, radius=3.0, steps=500, precision="fp64", psm_omega=variant,
+                                          moving_solids=True, device=DEVICE)
+    assert r["particle_momentum_change"] > 0.05
+    assert r["max_rel_drift"] < 1e-6
+    assert r["mass_drift"] < 1e-12
+    assert r["max_speed_ratio"] < 2.0
+
+
 def test_momentum_conserved_per_step_particle_variant():
     # the 'particle' variant exchanges momentum conservatively too (checked over the first 15 steps,
     # before its instability has grown): fp64 drift ≲ 1e-8

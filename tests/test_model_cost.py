@@ -1,48 +1,53 @@
 """Model only what a scene requires (issue 7, item 5): the frozen-bed path against the full
 coupled loop on the same bed, equal settings (warp_lbmdem.model_cost.frozen_vs_coupled).
 
-Quick variant: the cheap simple cubic bed of tests/test_extremes.py (no DEM packing), gravity off
-(a simple cubic lattice is not a stable deposit) and i = 1e-3 so that the free grains stay put.
-The measured default-bed figures are in docs/accuracy.md ("Model only what a scene requires").
+The bed is the 300-grain deposit of cases_moving.quick_bed() (n = 0.40, periodic sides) with
+gravity on and i = 0.1 upward (≪ i_c ≈ 1), so the grains stay put under their submerged weight.
+The coupled run's k is the mean of its last 20 checks (the grains' contact vibration makes one
+snapshot of V_d noisy: ±5 %).  The longer runs of docs/accuracy.md give −1.6 % (8000 steps).
 """
 
 import math
-import sys
 import warnings
-from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-from test_extremes import lattice_bed  # noqa: E402
-
-from warp_lbmdem.model_cost import format_report, frozen_vs_coupled  # noqa: E402
+from warp_lbmdem.cases_moving import quick_bed
+from warp_lbmdem.model_cost import format_report, frozen_vs_coupled
 
 
 @pytest.fixture(scope="module")
 def result():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return frozen_vs_coupled(packing=lattice_bed(small_layers=()), gradient=1e-3, max_steps=600, min_steps=600,
-                                 extra=["run.gravity_m_s2=0"])
+        return frozen_vs_coupled(packing=quick_bed(), max_steps=4000, min_steps=4000, convergence_tol=1e-9,
+                                 extra=["run.average_checks=20"])
 
 
 def test_frozen_path_skips_dem_and_revoxelisation(result):
     f, c = result["frozen"], result["coupled"]
     print(format_report(result))
     assert f["counters"]["dem_steps"] == 0 and f["counters"]["voxelisations"] == 1
-    assert f["counters"]["fluid_steps"] == c["counters"]["fluid_steps"] == 600
+    assert c["counters"]["fluid_steps"] == 4000
     # the coupled loop sub-cycles the DEM every fluid step
     assert c["dem_substeps"] >= 1
-    assert c["counters"]["dem_steps"] == 600 * c["dem_substeps"]
+    assert c["counters"]["dem_steps"] == 4000 * c["dem_substeps"]
     assert c["counters"]["voxelisations"] >= 1
-    assert c["max_grain_displacement_d50"] < 0.01  # the grains stayed put
+    assert c["max_grain_displacement_d50"] < 0.1  # the grains stayed put
     assert math.isfinite(f["k_m_s"]) and math.isfinite(c["k_m_s"]) and f["k_m_s"] > 0 and c["k_m_s"] > 0
     assert result["speedup"] > 1.0
 
 
-@pytest.mark.xfail(strict=True, reason="open: the coupled loop's k does not match the frozen path's (measured: "
-                   "default bed, 6 cells/d, i = 0.1: +22.5 %; this quick bed, i = 1e-3: about 66x), a discharge "
-                   "that does not scale with the gradient; see docs/accuracy.md 'Model only what a scene requires'")
 def test_frozen_and_coupled_k_agree(result):
-    assert result["coupled"]["k_m_s"] == pytest.approx(result["frozen"]["k_m_s"], rel=0.01)
+    # moving bounce-back interiors (particles.interior = "bounce_back"): measured +1..+3 % here,
+    # against +22.5 % with the equilibrium interiors, whose fluid mass diffused through the grains
+    assert result["coupled"]["k_m_s"] == pytest.approx(result["frozen"]["k_m_s"], rel=0.05)
+
+
+def test_equilibrium_interiors_leak(result):
+    """The older model, kept as an option, is measurably off on the same bed (why the default changed)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = frozen_vs_coupled(packing=quick_bed(), max_steps=1500, min_steps=1500, convergence_tol=1e-9,
+                              extra=["run.average_checks=5", "particles.interior=equilibrium"])
+    assert r["k_relative_difference"] > 0.10

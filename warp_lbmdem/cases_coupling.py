@@ -230,7 +230,7 @@ def hasimoto_K(phi):
 
 
 def dragged_sphere(box=32, radius=4.0, u=(0.004, 0.0, 0.0), tau=1.0, steps=3000, average=500, subsamples=4,
-                   precision="fp32", psm_omega="particle", device="cpu"):
+                   precision="fp32", psm_omega="particle", device="cpu", moving_solids=True):
     """A sphere dragged at constant velocity through a fully periodic box of fluid at rest.
 
     The sphere is re-voxelised at its new position every step.  In a periodic box the drag
@@ -251,7 +251,7 @@ def dragged_sphere(box=32, radius=4.0, u=(0.004, 0.0, 0.0), tau=1.0, steps=3000,
     # a nonzero placeholder compiles the Guo-forcing branch; the value is set every step
     model, psm = sphere_psm((n, n, n), [[n / 2.0] * 3], [radius], subsamples=subsamples, velocities=[u],
                             device=device, tau=tau, precision=precision, psm_omega=psm_omega,
-                            body_force=(1e-30, 0.0, 0.0))
+                            body_force=(1e-30, 0.0, 0.0), moving_solids=moving_solids)
     d = model.device
     solver = FluidSolver(model)
     a_st, b_st = model.state(), model.state()
@@ -301,7 +301,7 @@ def _nt_b(eps, tau):
 
 
 def spinning_sphere(box=32, radius=4.0, omega=(0.0, 0.0, 5e-4), tau=1.0, steps=2000, average=200, subsamples=4,
-                    precision="fp32", psm_omega="particle", device="cpu"):
+                    precision="fp32", psm_omega="particle", device="cpu", moving_solids=True):
     """A sphere spinning in place in a periodic box: torque vs the rotlet 8 π μ a³ Ω.
 
     The periodic images change it by O(φ) (the rotlet's gradient at a neighbour, a³/L³); not
@@ -313,7 +313,7 @@ def spinning_sphere(box=32, radius=4.0, omega=(0.0, 0.0, 5e-4), tau=1.0, steps=2
     nu = (tau - 0.5) / 3.0
     c = np.full(3, n / 2.0)
     model, psm = sphere_psm((n, n, n), [c], [radius], subsamples=subsamples, omegas=[om], device=device, tau=tau,
-                            precision=precision, psm_omega=psm_omega)
+                            precision=precision, psm_omega=psm_omega, moving_solids=moving_solids)
     solver = FluidSolver(model)
     a_st, b_st = model.state(), model.state()
     tq, fs = [], []
@@ -340,7 +340,7 @@ def spinning_sphere(box=32, radius=4.0, omega=(0.0, 0.0, 5e-4), tau=1.0, steps=2
 
 def momentum_exchange_conservation(box=16, radius=3.0, density_ratio=2.65, u_fluid=0.01, u_particle=(0.01, 0.004, 0.0),
                                    steps=500, tau=0.8, precision="fp64", subsamples=4, seed=1, psm_omega="source",
-                                   device="cpu"):
+                                   device="cpu", moving_solids=False):
     """A free sphere and fluid in a closed, fully periodic box, no external force.
 
     The fluid starts at equilibrium with a random (zero-mean is not required) velocity field,
@@ -358,7 +358,7 @@ def momentum_exchange_conservation(box=16, radius=3.0, density_ratio=2.65, u_flu
     up = np.asarray(u_particle, dtype=np.float64)
     c = np.full(3, n / 2.0) + rng.random(3)
     model, psm = sphere_psm((n, n, n), [c], [radius], subsamples=subsamples, velocities=[up], device=device, tau=tau,
-                            precision=precision, psm_omega=psm_omega)
+                            precision=precision, psm_omega=psm_omega, moving_solids=moving_solids)
     d = model.device
     # a smooth random velocity field (a few Fourier modes) plus a uniform part
     z, y, x = np.meshgrid(*(np.arange(n) + 0.5,) * 3, indexing="ij")
@@ -375,6 +375,7 @@ def momentum_exchange_conservation(box=16, radius=3.0, density_ratio=2.65, u_flu
     b_st = model.state()
     m = density_ratio * 4.0 / 3.0 * math.pi * radius**3
     mass0, pf0 = solver.totals(a_st)
+    mass0 = solver.totals(a_st, placeholders=True)[0]  # moving solids: the placeholders keep their fluid's mass
     p0 = pf0 + m * up
     scale = float(np.linalg.norm(m * up) + np.sum(np.linalg.norm(rho[..., None] * u, axis=-1)))
     scale = max(scale, 1e-30)
@@ -391,7 +392,8 @@ def momentum_exchange_conservation(box=16, radius=3.0, density_ratio=2.65, u_flu
         v = v + f / m
         pos = pos + v
         psm.update(_v3(pos, d), _v3(v, d), zero, rad, check=False)
-        mass, pf = solver.totals(a_st)
+        _, pf = solver.totals(a_st)
+        mass = solver.totals(a_st, placeholders=True)[0]
         drifts.append(float(np.linalg.norm(pf + m * v - p0)) / scale)
         speeds.append(float(np.linalg.norm(v)))
         mass_drift = max(mass_drift, abs(mass / mass0 - 1.0))

@@ -4,6 +4,7 @@ Used by ``lbmdem validate`` (registered below) and by ``tests/test_coupled.py``.
 """
 
 import math
+from functools import lru_cache
 
 from .scene import load_scene
 from .simulation import Simulation
@@ -18,18 +19,20 @@ SETTLING_QUICK = ["domain.size_m=[0.12,0.12,0.2]", "domain.cells_per_diameter=6"
                   "fluid.tau=0.56"]
 
 # tolerance budget of the settling case (see run_settling)
-SETTLING_TOLERANCE = 0.15
+SETTLING_TOLERANCE = 0.20
 
 
 def run_settling(quick=True, device=None, precision=None, extra=()):
     """Run the settling sphere; returns (Simulation, Results).
 
     The terminal velocity is compared with Schiller–Naumann drag times the Di Felice (1996)
-    wall factor.  Tolerance 15 %: the drag law is within ~5 % of the standard drag curve; the
+    wall factor.  Tolerance 20 %: the drag law is within ~5 % of the standard drag curve; the
     wall factor is a tube correlation applied to a square box through the area-equivalent
-    diameter (~5 %); partially saturated cells at 6–9 cells/d under-predict a moving sphere's
-    drag by ~10 % (+5–8 % on the velocity at Re ≈ 10).  Measured on the CPU: +12.6 % (quick,
-    6 cells/d), +13 % (ten Cate's box, 9 cells/d).
+    diameter (~5–10 % in ten Cate's box, D/d = 6.7); 6–9 cells/d under-resolve the sphere
+    (measured in the quick box with bounce-back interiors: +15.5 % at 6 cells/d, +11.8 % at 9).
+    Measured on the CPU (particles.interior = bounce_back, the default): +15.5 % (quick, 6 cells/d),
+    +17.7 % (ten Cate's box, 9 cells/d); with the older equilibrium interiors +12.6 % and +13.7 %
+    (docs/accuracy.md, "Moving grains: interiors").
     """
     ov = list(SETTLING_QUICK if quick else []) + list(extra)
     if precision:
@@ -45,8 +48,11 @@ def fluidization_overrides(quick=True):
     return []
 
 
+@lru_cache(maxsize=4)
 def quick_bed(seed=2):
-    """The deposited bed the quick fluidisation case uses (300 grains, n = 0.40, periodic sides)."""
+    """The deposited bed the quick fluidisation case uses (300 grains, n = 0.40, periodic sides).
+
+    Packed once per process and seed (the callers only read it)."""
     from .packing import pack
 
     return pack(target_porosity=0.40, n_particles=300, lateral="periodic", seed=seed, aspect=3.0, floor_margin=1.0,

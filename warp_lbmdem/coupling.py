@@ -100,6 +100,14 @@ class PsmLattice:
         wp.launch(vk.fill_entries, dim=self.n,
                   inputs=[a.particle_pos, self.radius_lu, nx, ny, nz, px, py, pz, self.subsamples, PSM_SLOTS,
                           a.psm_index, self.entry_fill, a.psm_particle, a.psm_eps, self.overflow], device=d)
+        if self.model.moving_solids:
+            from .flows import FULLY_COVERED
+
+            wp.launch(vk.update_covered_flags, dim=self.capacity,
+                      inputs=[self.n_entries, a.psm_cell, a.psm_index, a.psm_particle, a.psm_eps, float(FULLY_COVERED),
+                              nx, ny, nz, px, py, pz], outputs=[self.model.flags], device=d)
+            wp.launch(vk.release_stale_flags, dim=self.model.cell_count, inputs=[a.psm_index],
+                      outputs=[self.model.flags], device=d)
         if wp.get_device(d).is_capturing:
             wp.launch(_count_event, dim=1, inputs=[self._device_voxelisations], device=d)
         else:

@@ -86,6 +86,7 @@ class FluidModel:
     psm: bool = False
     psm_weighting: str = "nt"
     psm_omega: str = "particle"  # f_-i^eq(U_p): Zick-Homsy within 3 % at 16 cells/d; "source" is -4..-10 %
+    moving_solids: bool = False  # cells wholly inside moving grains become moving bounce-back nodes
     device: object = None
     flags: wp.array = field(init=False, repr=False)
 
@@ -120,7 +121,13 @@ class FluidModel:
             raise StabilityError(f"inlet velocity {speed:.4g} (lattice) is Ma {speed / math.sqrt(CS2):.3g}, must be < 0.1")
         self.device = wp.get_device(self.device)
         nx, ny, nz = self.shape
-        if self.solid is not None:
+        if self.moving_solids and not self.psm:
+            raise SceneError("moving_solids needs psm=True (the grains' cells come from the partially saturated list)")
+        if self.moving_solids and self.solid is not None:
+            raise SceneError("moving_solids and fixed solid flags cannot be combined")
+        if self.moving_solids:
+            self.flags = wp.zeros(nx * ny * nz, dtype=wp.uint8, device=self.device)  # set by the voxeliser
+        elif self.solid is not None:
             solid = np.asarray(self.solid, dtype=bool)
             if solid.shape != (nz, ny, nx):
                 raise SceneError(f"solid flags must have shape (nz, ny, nx) = {(nz, ny, nx)}, got {solid.shape}")
@@ -180,6 +187,7 @@ class FluidModel:
             psm_weighting=self.psm_weighting,
             psm_omega=self.psm_omega,
             macro=macro,
+            moving_solid=self.moving_solids,
         )
 
     def state(self, rho=1.0, u=(0.0, 0.0, 0.0)):
@@ -415,12 +423,18 @@ class FluidSolver:
                                  step=step, cell=cell)
         return umax
 
-    def totals(self, state: FluidState):
-        """(mass, momentum vec) of the fluid cells, summed in float64 on the device."""
+    def totals(self, state: FluidState, placeholders: bool = False):
+        """(mass, momentum vec) of the fluid cells, summed in float64 on the device.
+
+        placeholders: also the cells inside moving grains (``moving_solids``), whose mass is
+        the fluid they swallowed (fluid plus placeholders conserve mass)."""
         m = self.model
         self._totals.zero_()
-        wp.launch(reduce.total_mass_momentum, dim=m.cell_count,
-                  inputs=[state.f, m.flags, int(m.solid is not None), self._totals], device=self.device)
+        use = 0
+        if m.solid is not None or m.moving_solids:
+            use = 2 if (placeholders and m.moving_solids) else 1
+        wp.launch(reduce.total_mass_momentum, dim=m.cell_count, inputs=[state.f, m.flags, use, self._totals],
+                  device=self.device)
         t = self._totals.numpy()
         return float(t[0]), t[1:4].copy()
 

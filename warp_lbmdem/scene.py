@@ -200,6 +200,7 @@ _FIELDS = [
     _num("particles.sieve_mass_fractions", "float_list", None, "Mass fraction of each sieve class (same length as sieve_sizes_m, sum 1 within 1e-6). Without a curve, diameters are uniform by mass in [size_min_m, size_max_m].", ge=0),
     _num("particles.porosity", "float", 0.40, "Target porosity n of the packing.", ge=0.2, le=0.7, interval=True),
     _bool("particles.frozen", True, "Grains held fixed during the flow (permeability below the critical gradient: DEM and re-voxelisation skipped)."),
+    _enum("particles.interior", ("bounce_back", "equilibrium"), "Cells wholly inside a moving grain: moving bounce-back nodes (Ladd's link momentum with the grain's velocity; a frozen bed's grains are fixed bounce-back nodes either way), or partially saturated cells reset to equilibrium at the grain's velocity every step (the earlier model: fluid mass diffuses through the grains)."),
     _bool("particles.rotation", True, "Integrate grain rotation."),
     _num("particles.seed", "int", 0, "Random seed of the packing generator.", ge=0),
     _num("particles.stiffness_scale", "float", 1.0, "DEM reduced-stiffness factor applied to E (larger DEM step, softer grains).", gt=0, le=1, interval=True),
@@ -216,6 +217,7 @@ _FIELDS = [
     _num("run.min_steps", "int", 500, "Fluid steps before convergence may stop the run.", ge=0),
     _num("run.convergence_tol", "float", 1e-4, "Steady when the relative change of V_d per 1000 steps is below this.", gt=0),
     _num("run.check_interval", "int", 100, "Steps between convergence / stability checks.", ge=1),
+    _num("run.average_checks", "int", 10, "Moving grains: checks averaged for the reported k and its convergence (the grains' contact vibration makes one snapshot of V_d noisy). A frozen bed reports its last check.", ge=1),
     _num("run.checkpoint_interval", "int", 0, "Steps between checkpoints (0 = off).", ge=0),
     _num("run.output_frames", "int", 20, "Time samples written to the USD scene.", ge=0, le=10000),
     _num("run.dem_substeps_max", "int", 10000, "Most DEM sub-steps allowed per fluid step (more is an error).", ge=1),
@@ -307,6 +309,7 @@ class ParticleParams:
     sieve_mass_fractions: tuple[float, ...] | None
     porosity: float
     frozen: bool
+    interior: str
     rotation: bool
     seed: int
     stiffness_scale: float
@@ -356,6 +359,7 @@ class RunParams:
     min_steps: int
     convergence_tol: float
     check_interval: int
+    average_checks: int
     checkpoint_interval: int
     output_frames: int
     dem_substeps_max: int

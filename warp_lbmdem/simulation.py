@@ -237,7 +237,7 @@ class Simulation:
                                       periodic=(periodic_lat, periodic_lat, False), bc_axis=2, bc_low="pressure",
                                       bc_high="pressure", rho_low=self.rho_low, rho_high=self.rho_high, psm=True,
                                       psm_weighting=sc.fluid.psm_weighting, psm_omega=sc.fluid.psm_omega,
-                                      device=self.device)
+                                      moving_solids=self._moving_solids(), device=self.device)
         self.bed_bottom = bed_bottom
         self.bed_height0 = self._bed_height(pos, radii)
         box = None
@@ -373,7 +373,7 @@ class Simulation:
                                       magic_lambda=sc.fluid.magic_lambda, precision=sc.fluid.precision,
                                       periodic=(False, False, False), psm=True,
                                       psm_weighting=sc.fluid.psm_weighting, psm_omega=sc.fluid.psm_omega,
-                                      device=self.device)
+                                      moving_solids=self._moving_solids(), device=self.device)
         lx, ly, lz = (n * units.dx for n in self.shape)
         ref = settling_reference(2.0 * a_m, sc.material.density_kg_m3, sc.fluid.density_kg_m3,
                                  sc.fluid.kinematic_viscosity_m2_s, sc.run.gravity_m_s2)
@@ -383,6 +383,10 @@ class Simulation:
         self._init_grains(start, np.array([a_m]), moving=True,
                           box=(np.zeros(3), np.array([lx, ly, lz])), walls="box")
         self._init_fluid()
+
+    def _moving_solids(self):
+        """Cells wholly inside moving grains as moving bounce-back nodes (particles.interior)."""
+        return (not self.frozen) and self.scene.particles.interior == "bounce_back"
 
     def _build_packing_only(self):
         self.fluid_model = None
@@ -748,6 +752,10 @@ class Simulation:
             h["step"].append(self.step_count)
             for key, value in m.items():
                 h.setdefault(key, []).append(float(value))
+            if self._averaged():
+                w = rp.average_checks
+                for key in ("primary", "k_m_s"):
+                    h.setdefault(f"{key}_mean", []).append(float(np.mean(h[key][-w:])))
             change = self._relative_change_per_1000()
             if progress is not None:
                 info = {"k": m["k_m_s"], "change/1000": change}
@@ -820,10 +828,14 @@ class Simulation:
             "submerged_weight_n": weight, "bed_height0_m": self.bed_height0}
         return r
 
+    def _averaged(self):
+        """Moving grains in a permeability scene: k is the mean of the last run.average_checks checks."""
+        return getattr(self, "moving", False) and self.scene.kind == "permeability"
+
     def _relative_change_per_1000(self):
         h = self.history
         steps = h["step"]
-        vd = h["primary"]
+        vd = h["primary_mean"] if self._averaged() else h["primary"]
         if len(steps) < 2:
             return float("nan")
         # compare with the sample about 1000 steps back (or the oldest)
@@ -847,6 +859,17 @@ class Simulation:
             r.discharge_velocity_m_s = m["discharge_velocity_m_s"]
             r.pressure_drop_pa = m["pressure_drop_pa"]
             r.mach = m["mach"]
+            h = self.history
+            if self._averaged() and h.get("k_m_s"):
+                # the mean over the last checks (the vibrating grains make one snapshot noisy)
+                w = self.scene.run.average_checks
+                ks = np.asarray(h["k_m_s"][-w:], dtype=float)
+                r.k_m_s = float(np.mean(ks))
+                r.K_m2 = r.k_m_s * self.units.nu / G
+                r.discharge_velocity_m_s = float(np.mean(h["discharge_velocity_m_s"][-w:]))
+                r.extra["k_checks_averaged"] = int(ks.size)
+                r.extra["k_standard_error_m_s"] = float(np.std(ks, ddof=1) / math.sqrt(ks.size)) if ks.size > 1 \
+                    else float("nan")
             # Reynolds number at the scene's physical gradient (Darcy: V_d scales with i)
             vd_phys = r.k_m_s * self.hydraulic_gradient_target if hasattr(self, "hydraulic_gradient_target") \
                 else r.discharge_velocity_m_s
