@@ -485,10 +485,14 @@ def _momentum(quick, device, precision):
 
     p = _p(precision, "fp64")
     tol = {"fp64": 1e-6, "fp32": 1e-5, "fp16": 1e-2}[p]
-    r = momentum_exchange_conservation(box=16, radius=3.0, steps=500, precision=p, psm_omega="source", device=device)
+    # the model a scene runs for moving grains: bounce-back interiors, Ω^s with f_-i^eq(U_p)
+    # (measured drift fp64 3.8e-9, fp32 6.7e-6, fp16 2.2e-5)
+    r = momentum_exchange_conservation(box=16, radius=3.0, steps=500, precision=p, psm_omega="particle",
+                                       moving_solids=True, device=device)
     return [row(f"momentum_conservation[{p}]", "max |P(t) − P(0)| / scale over 500 steps", r["max_rel_drift"], 0.0,
                 "conserved", tol, absolute=True,
-                settings=f"16³, a 3, ρ_s/ρ_f 2.65, source Ω^s, particle Δp/scale {r['particle_momentum_change']:.2f}")]
+                settings=f"16³, a 3, ρ_s/ρ_f 2.65, bounce-back interior, particle Ω^s, particle Δp/scale "
+                         f"{r['particle_momentum_change']:.2f}")]
 
 
 # =============================================================================== command line
