@@ -137,6 +137,21 @@ def make_step_kernel(cfg: StepConfig):
         return any(WALL[a] and E[q][a] != 0 for a in range(3))
 
     @wp.func
+    def stored_moments(f: wp.array2d(dtype=S), cell: int) -> wp.types.vector(length=4, dtype=C):
+        """(ρ − 1, j) of the populations stored at a cell (f − w, so Σ f is ρ − 1)."""
+        d = C(0.0)
+        jx = C(0.0)
+        jy = C(0.0)
+        jz = C(0.0)
+        for q in range(Q):
+            fq = C(f[q, cell])
+            d += fq
+            jx += fq * C(wp.static(float(E[q][0])))
+            jy += fq * C(wp.static(float(E[q][1])))
+            jz += fq * C(wp.static(float(E[q][2])))
+        return V4(d, jx, jy, jz)
+
+    @wp.func
     def zou_he(g: V19, sgn: int, rho_bc: C, u_bc: V3, velocity_bc: int) -> V19:
         # sgn = +1 on the low face (inward normal +a), -1 on the high face
         one = C(1.0)
@@ -235,13 +250,9 @@ def make_step_kernel(cfg: StepConfig):
                 vp0 = grain_velocity_at(centre0, p0, particle_pos, particle_vel, particle_omega, nx, ny, nz,
                                         wp.static(int(PX)), wp.static(int(PY)), wp.static(int(PZ)))
                 vq = V3(C(vp0[0]), C(vp0[1]), C(vp0[2]))
-                d0 = C(0.0)
-                j0 = V3()
-                for q in range(Q):
-                    fq = C(f_in[q, cell])
-                    d0 += fq
-                    j0 = j0 + V3(fq * C(wp.static(float(E[q][0]))), fq * C(wp.static(float(E[q][1]))),
-                                 fq * C(wp.static(float(E[q][2]))))
+                own = stored_moments(f_in, cell)
+                d0 = own[0]
+                j0 = V3(own[1], own[2], own[3])
                 r0 = C(1.0) + d0
                 vsq = C(1.5) * wp.dot(vq, vq)
                 for q in range(Q):
@@ -510,10 +521,8 @@ def make_step_kernel(cfg: StepConfig):
                     s1 = claim_slot(psm_particle, entry, link_p1)
                     if fl == wp.uint8(5):
                         # the placeholder's content becomes fluid: the grain gives up its momentum
-                        for q in range(Q):
-                            fq = C(f_in[q, cell])
-                            jr = jr + V3(fq * C(wp.static(float(E[q][0]))), fq * C(wp.static(float(E[q][1]))),
-                                         fq * C(wp.static(float(E[q][2]))))
+                        own = stored_moments(f_in, cell)
+                        jr = V3(own[1], own[2], own[3])
                         big = float(-1.0)
                         for k in range(K):
                             if psm_particle[entry, k] >= 0 and psm_eps[entry, k] > big:
