@@ -663,8 +663,7 @@ class DEMSolver:
         self._flags = wp.zeros(2, dtype=wp.int32, device=model.device)
         self.rebuild_every_step = False  # force a rebuild each step (testing)
         self._torque_scratch = None
-        self._graphs = {}  # advance(): key -> captured chunk of steps
-        self._graph_cached = None
+        self._graphs = {}  # advance(): key -> (captured chunk of steps, its state)
         self._graph_broken = False
 
     def _check_dt(self, dt):
@@ -871,10 +870,8 @@ class DEMSolver:
         chunk = max(1, min(int(chunk), steps))
         done = 0
         if use and not self._graph_broken and steps >= chunk:
-            graph = self._graph_for(state, chunk)  # a fresh capture replays once (its first launch)
+            graph, done = self._graph_for(state, chunk)  # a fresh capture has run once (its first launch)
             if graph is not None:
-                done = chunk if graph is not self._graph_cached else 0
-                self._graph_cached = graph
                 while steps - done >= chunk:
                     wp.capture_launch(graph)
                     done += chunk
@@ -882,20 +879,19 @@ class DEMSolver:
                     state.step_count += chunk
                 if self.check_device_flags(state):
                     self._graphs.clear()  # the list grew: the graphs hold the old one
-                    self._graph_cached = None
         for _ in range(steps - done):
             self.step(state)
         return state
 
     def _graph_for(self, state, chunk):
-        """The graph of ``chunk`` steps of ``state``; a new one has been launched once (its
-        first launch instantiates it and can fail: then None, and the solver steps eagerly)."""
+        """(graph of ``chunk`` steps of ``state``, steps it has already run): a new graph is
+        launched once (its first launch instantiates it and can fail: then (None, 0), and the
+        solver steps eagerly)."""
         m = self.model
         key = (id(state), id(state.contacts), m.material_version, chunk, self.dt, state.contacts.capacity)
         if key in self._graphs and self._graphs[key][1] is state:
-            return self._graphs[key][0]
+            return self._graphs[key][0], 0
         self._graphs.clear()  # one live graph: states and materials change between packing passes
-        self._graph_cached = None
         self.prepare_capture(state)
         t, n = state.time, state.step_count
         try:
@@ -913,10 +909,10 @@ class DEMSolver:
         state.time += chunk * self.dt
         state.step_count += chunk
         self._graphs[key] = (cap.graph, state)  # holding the state keeps its id (the key) unique
-        return cap.graph
+        return cap.graph, chunk
 
     def _graph_failed(self, exc):
         warnings.warn(f"DEM steps could not be captured in a graph ({type(exc).__name__}: {exc}); "
                       "stepping without graphs", RuntimeWarning, stacklevel=3)
         self._graph_broken = True
-        return None
+        return None, 0
