@@ -621,15 +621,23 @@ def make_step_kernel(cfg: StepConfig):
         if wp.static(FP16):
             # stochastic rounding: a uniform dither of one fp16 ulp before round-to-nearest makes
             # the stored value unbiased, so slow modes whose change per step is below an ulp do not
-            # stagnate (plain rounding freezes a Poiseuille profile ~4 % off at tau = 0.8)
+            # stagnate (plain rounding freezes a Poiseuille profile ~4 % off at tau = 0.8).  The ulp
+            # comes from the fp32 exponent bits (fp16 keeps 10 of fp32's 23 mantissa bits; below
+            # 2^-14 the subnormal spacing 2^-24), and each 32-bit random number dithers two
+            # populations with 16 bits each, symmetric about 0 (log2/pow/one draw per population: 25.6
+            # G cell updates/s on an H100 at 256³; this: 29.0, docs/performance.md)
             rng = wp.rand_init(seed[1], cell)
+            bits = int(0)
             for q in range(Q):
                 v = float(out[q])
-                a = wp.abs(v)
-                ulp = float(5.960464477539063e-08)  # 2^-24, fp16 subnormal spacing
-                if a >= 6.103515625e-05:
-                    ulp = wp.pow(2.0, wp.floor(wp.log2(a)) - 10.0)
-                f_out[q, cell] = S(v + (wp.randf(rng) - 0.5) * ulp)
+                ue = wp.max(((wp.cast(v, wp.int32) >> 23) & 255) - 10, 103)
+                ulp = wp.cast(ue << 23, wp.float32)
+                if wp.static(q % 2 == 0):
+                    bits = wp.randi(rng)
+                else:
+                    bits = bits >> 16
+                dither = (float(bits & 65535) + 0.5) * float(1.0 / 65536.0) - 0.5
+                f_out[q, cell] = S(v + dither * ulp)
         else:
             for q in range(Q):
                 f_out[q, cell] = S(out[q])

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU session stages, run after the warp wheel is installed in ~/site (docs/performance.md, "GPU session").
 # usage: bash scripts/gpu_session.sh STAGE...
-#   info lbm graphs dem coupled frozen fluidization all validate quick
+#   info lbm graphs dem coupled frozen fluidization perf all validate quick
 # A packing made on the CPU (gpu_inputs/default_packing.npz, carried) spares the GPU the packing run.
 # Each stage logs under $OUT and has its own timeout, so a slow stage cannot cost the others' results.
 export PYTHONPATH=~/site:$PWD:$PYTHONPATH PYTHONUNBUFFERED=1
@@ -23,6 +23,29 @@ for stage in "$@"; do
     frozen) timeout ${FROZEN_S:-150} $L bench coupled --bed frozen --cells-per-diameter ${FROZEN_CPD:-36} \
               --device cuda:0 --json $PK 2>&1 | tee "$OUT/frozen.log" ;;
     fluidization) timeout ${FLUID_S:-150} $L bench fluidization --device cuda:0 --json 2>&1 | tee "$OUT/fluidization.log" ;;
+    perf) # the figures that change with the fluid kernel: 256³ fp32/fp16, the frozen and moving bed at
+          # 36 cells/d and the 50 k-grain fluidisation, each run's JSON appended to perf.json
+          ( for p in fp32 fp16; do timeout 60 $L bench lbm --size 256 --steps 40 --precision $p --device cuda:0 --json; done
+            timeout ${FROZEN_S:-120} $L bench coupled --bed frozen --cells-per-diameter 36 \
+              --device cuda:0 --json $PK
+            timeout ${MOVING_S:-90} $L bench coupled --bed moving --cells-per-diameter 36 --device cuda:0 --json $PK
+            timeout ${FLUID_S:-200} $L bench fluidization --device cuda:0 --json
+          ) > "$OUT/perf.json" 2> "$OUT/perf.err"; tail -3 "$OUT/perf.err"
+          python3 - "$OUT/perf.json" <<'PY' 2>&1 | tee "$OUT/perf.txt"
+import json, sys
+from warp_lbmdem.bench import format_table
+text, rows, dec = open(sys.argv[1]).read(), [], json.JSONDecoder()
+i = 0
+while True:  # the commands' JSON documents one after the other
+    while i < len(text) and text[i].isspace():
+        i += 1
+    if i >= len(text):
+        break
+    obj, i = dec.raw_decode(text, i)
+    rows.extend(obj if isinstance(obj, list) else [obj])
+print(format_table(rows))
+PY
+          ;;
     all) timeout ${ALL_S:-420} $L bench all --device cuda:0 --json $PK > "$OUT/bench_all.json" 2> "$OUT/bench_all.err"
          echo "bench all rc $?"; tail -5 "$OUT/bench_all.err"
          python3 -c "import json,sys; from warp_lbmdem.bench import format_table; print(format_table(json.load(open(sys.argv[1]))))" \

@@ -23,6 +23,19 @@ def _same(a, b):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6 * float(np.max(np.abs(b))))
 
 
+def _same_as_eager(graph, eager, eager_again):
+    """Graph replay against host-driven steps.  CPU: bit-identical.  CUDA: the contact forces'
+    atomic sums reorder from run to run, and 60-100 stiff contact steps amplify that (seen on an
+    H100: 1 % in small velocity components, half of tiny tangential springs), so the replay may
+    differ from the eager run by no more than a second eager run does (x 4, + float32 rounding)."""
+    if DEVICE == "cpu":
+        np.testing.assert_array_equal(graph, eager)
+        return
+    spread = float(np.max(np.abs(eager_again - eager)))
+    scale = float(np.max(np.abs(eager)))
+    assert float(np.max(np.abs(graph - eager))) <= 4.0 * spread + 1e-6 * scale, (spread, scale)
+
+
 def _dem_bed(n=120, max_neighbours=None, skin=2e-6):
     radius, x, lo, hi = _bed(n, seed=3)
     mat = Material(E=6.1e8, nu=0.4, mu=0.5, e=0.3, density=2650.0)
@@ -35,12 +48,14 @@ def _dem_bed(n=120, max_neighbours=None, skin=2e-6):
 
 def test_dem_steps_in_a_graph_match_host_driven_steps():
     model, a = _dem_bed()
-    b = a.copy()
+    b, c = a.copy(), a.copy()
     solver_a, solver_b = DEMSolver(model, v_max=2.0), DEMSolver(model, v_max=2.0)
+    solver_c = DEMSolver(model, v_max=2.0)
     solver_a.step(a)
     solver_b.step(b)
     solver_b.prepare_capture(b)
     chunk, chunks = 10, 6
+    solver_c.run(c, 1 + chunk * chunks)
     builds_a0, builds_b0 = a.contacts.builds, b.contacts.builds
     with wp.ScopedCapture(device=DEVICE) as cap:
         for _ in range(chunk):
@@ -55,8 +70,8 @@ def test_dem_steps_in_a_graph_match_host_driven_steps():
     assert rebuilds_a >= 3  # the grains move far enough for the decision to matter
     assert rebuilds_b == rebuilds_a
     _same(b.position.numpy(), a.position.numpy())
-    _same(b.velocity.numpy(), a.velocity.numpy())
-    _same(b.contacts.xi.numpy(), a.contacts.xi.numpy())
+    _same_as_eager(b.velocity.numpy(), a.velocity.numpy(), c.velocity.numpy())
+    _same_as_eager(b.contacts.xi.numpy(), a.contacts.xi.numpy(), c.contacts.xi.numpy())
 
 
 def test_dem_overflow_inside_a_graph_is_reported_and_grown():
@@ -188,8 +203,9 @@ def test_dem_advance_replays_graphs_like_run():
     """DEMSolver.advance (graph chunks, used by packing and bench dem) = step-by-step run,
     with the host clock and step count kept; a material change makes a new graph."""
     model, a = _dem_bed()
-    b = a.copy()
+    b, c = a.copy(), a.copy()
     solver_a, solver_b = DEMSolver(model, v_max=2.0), DEMSolver(model, v_max=2.0)
+    DEMSolver(model, v_max=2.0).run(c, 105)
     solver_a.run(a, 65)
     solver_b.advance(b, 65, graphs=True, chunk=20)  # 3 replays + 5 eager steps
     solver_b.advance(b, 40, graphs=True, chunk=20)  # the cached graph, 2 replays
@@ -198,7 +214,7 @@ def test_dem_advance_replays_graphs_like_run():
     assert b.step_count == a.step_count == 105
     assert abs(b.time - a.time) < 1e-12 * max(a.time, 1.0)
     _same(b.position.numpy(), a.position.numpy())
-    _same(b.contacts.xi.numpy(), a.contacts.xi.numpy())
+    _same_as_eager(b.contacts.xi.numpy(), a.contacts.xi.numpy(), c.contacts.xi.numpy())
     graph = next(iter(solver_b._graphs.values()))[0]
     model.set_material(model.material)
     solver_b.advance(b, 20, graphs=True, chunk=20)

@@ -35,6 +35,14 @@ def copy_bandwidth(device, nbytes=1 << 30, repeats=20):
     return 2.0 * n * 4 / t / 1e9
 
 
+def kernel_resources(solver, macro=False):
+    """Registers and local (spill) bytes per thread of the solver's step kernel on CUDA, else {}."""
+    if not solver.device.is_cuda:
+        return {}
+    p = wp.get_cuda_kernel_properties(solver._kernels[bool(macro)], device=solver.device)
+    return {"kernel_registers": int(p["register_count"]), "kernel_local_bytes": int(p["local_memory_size"])}
+
+
 def _time_steps(solver, a, b, steps, graph):
     """Median seconds per step over a few repeats of `steps` steps (pairs a→b→a)."""
     device = solver.device
@@ -94,6 +102,7 @@ def bench_lbm(size=64, steps=20, collision="trt", precision="fp32", device=None,
         "bytes_per_cell_update": bpc,
         "achieved_gb_s": gbs,
     }
+    out.update(kernel_resources(solver))
     if device.is_cuda:
         bw = copy_bandwidth(device)
         out["copy_bandwidth_gb_s"] = bw
@@ -198,7 +207,8 @@ def _bench_frozen(scene, device, packing, steps):
             "seconds_per_step": t, "fluid_mlups": fluid_cells / t / 1e6, "lattice_mlups": cells / t / 1e6,
             "empty_box_mlups": empty["mlups"], "fraction_of_empty_box": cells / t / 1e6 / empty["mlups"],
             "fluid_fraction_of_empty_box": fluid_cells / t / 1e6 / empty["mlups"],
-            "graph_replays": replays, "_packing": packing}
+            "psm_cells": sim.psm.entries_used(), **kernel_resources(sim.fluid_solver), "graph_replays": replays,
+            "_packing": packing}
 
 
 def _bench_moving(scene, device, packing, steps):
@@ -209,7 +219,8 @@ def _bench_moving(scene, device, packing, steps):
     t2, replays2, stages2 = _timed_steps(sim2, max(2, steps // 2))
     row = {"benchmark": "coupled_moving", "device": device.alias, "device_name": device.name, "lattice": list(sim2.shape), "cells": cells,
            "grains": len(sim2.packing.radii), "dem_substeps": sim2.dem_substeps, "seconds_per_step": t2,
-           "graph_replays": replays2, "seconds_per_step_synchronised_split": sum(stages2.values())}
+           "graph_replays": replays2, "seconds_per_step_synchronised_split": sum(stages2.values()),
+           **kernel_resources(sim2.fluid_solver)}
     for k, v in stages2.items():
         row[f"{k}_s"] = v
     return row
@@ -261,7 +272,8 @@ def bench_fluidization(grains=50_000, cells_per_diameter=8, steps=20, device=Non
            "lattice": list(sim.shape), "cells": cells, "grains": len(packing.radii),
            "porosity": packing.porosity, "dem_substeps": sim.dem_substeps, "seconds_per_step": t,
            "graph_replays": replays, "lattice_mlups": cells / t / 1e6, "setup_s": t_build,
-           "psm_cells": sim.psm.entries_used(), "psm_capacity": sim.psm.capacity}
+           "psm_cells": sim.psm.entries_used(), "psm_capacity": sim.psm.capacity,
+           **kernel_resources(sim.fluid_solver)}
     total = sum(stages.values())
     for k, v in stages.items():
         row[f"{k}_s"] = v
