@@ -16,6 +16,7 @@ particles (atomics; not slab-split):
 moving bed: the full lattice is never swept).
 """
 
+import numpy as np
 import warp as wp
 
 
@@ -80,6 +81,37 @@ def cell_fraction(cx: float, cy: float, cz: float, r: float, samples: int) -> fl
     return float(inside) / float(samples * samples * samples)
 
 
+@wp.func
+def box_cell(c: wp.vec3, r: float, t: int, span: int, nx: int, ny: int, nz: int, px: int, py: int,
+             pz: int) -> wp.vec4i:
+    """Cell t of the span³ block that starts at the cell holding c − r: (i, j, k) unwrapped and
+    the wrapped cell index, the index -1 past the sphere's bounding box or off a non-periodic edge."""
+    di = t % span
+    dj = (t / span) % span
+    dk = t / (span * span)
+    i = int(wp.floor(c[0] - r)) + di
+    j = int(wp.floor(c[1] - r)) + dj
+    k = int(wp.floor(c[2] - r)) + dk
+    cell = int(-1)
+    if i <= int(wp.floor(c[0] + r)) and j <= int(wp.floor(c[1] + r)) and k <= int(wp.floor(c[2] + r)):
+        ii = wrap_index(i, nx, px)
+        jj = wrap_index(j, ny, py)
+        kk = wrap_index(k, nz, pz)
+        if ii >= 0 and jj >= 0 and kk >= 0:
+            cell = (kk * ny + jj) * nx + ii
+    return wp.vec4i(i, j, k, cell)
+
+
+def box_span(max_radius):
+    """Cells per axis that a sphere of radius ≤ max_radius (lattice units) can touch."""
+    return int(np.floor(2.0 * float(max_radius))) + 2
+
+
+# The voxelisation kernels run one thread per (grain, cell of its bounding box), launched as
+# (grains, span³): a few large grains (a settling sphere, a bed at 36 cells/d) still fill the
+# device.  On the CPU the threads run in launch order, the order of a loop per grain.
+
+
 @wp.kernel(enable_backward=False)
 def mark_cells(
     pos: wp.array(dtype=wp.vec3),
@@ -90,31 +122,23 @@ def mark_cells(
     px: int,
     py: int,
     pz: int,
+    span: int,
     cell_count: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
 ):
-    p = wp.tid()
+    p, t = wp.tid()
     c = pos[p]
     r = radius[p]
-    x0 = int(wp.floor(c[0] - r))
-    x1 = int(wp.floor(c[0] + r))
-    y0 = int(wp.floor(c[1] - r))
-    y1 = int(wp.floor(c[1] + r))
-    z0 = int(wp.floor(c[2] - r))
-    z1 = int(wp.floor(c[2] + r))
-    for k in range(z0, z1 + 1):
-        kk = wrap_index(k, nz, pz)
-        if kk < 0:
-            continue
-        for j in range(y0, y1 + 1):
-            jj = wrap_index(j, ny, py)
-            if jj < 0:
-                continue
-            for i in range(x0, x1 + 1):
-                ii = wrap_index(i, nx, px)
-                if ii < 0:
-                    continue
-                if cell_touches(float(i) - c[0], float(j) - c[1], float(k) - c[2], r):
-                    wp.atomic_add(cell_count, (kk * ny + jj) * nx + ii, 1)
+    if t == 0:
+        ext = int(wp.floor(c[0] + r)) - int(wp.floor(c[0] - r))
+        ext = wp.max(ext, int(wp.floor(c[1] + r)) - int(wp.floor(c[1] - r)))
+        ext = wp.max(ext, int(wp.floor(c[2] + r)) - int(wp.floor(c[2] - r)))
+        if ext + 1 > span:
+            wp.atomic_add(overflow, 2, 1)  # a grain larger than the radius the lattice was built for
+    b = box_cell(c, r, t, span, nx, ny, nz, px, py, pz)
+    if b[3] >= 0:
+        if cell_touches(float(b[0]) - c[0], float(b[1]) - c[1], float(b[2]) - c[2], r):
+            wp.atomic_add(cell_count, b[3], 1)
 
 
 @wp.kernel(enable_backward=False)
@@ -148,43 +172,28 @@ def fill_entries(
     pz: int,
     samples: int,
     slots: int,
+    span: int,
     psm_index: wp.array(dtype=wp.int32),
     entry_fill: wp.array(dtype=wp.int32),
     psm_particle: wp.array2d(dtype=wp.int32),
     psm_eps: wp.array2d(dtype=float),
     overflow: wp.array(dtype=wp.int32),
 ):
-    p = wp.tid()
+    p, t = wp.tid()
     c = pos[p]
     r = radius[p]
-    x0 = int(wp.floor(c[0] - r))
-    x1 = int(wp.floor(c[0] + r))
-    y0 = int(wp.floor(c[1] - r))
-    y1 = int(wp.floor(c[1] + r))
-    z0 = int(wp.floor(c[2] - r))
-    z1 = int(wp.floor(c[2] + r))
-    for k in range(z0, z1 + 1):
-        kk = wrap_index(k, nz, pz)
-        if kk < 0:
-            continue
-        for j in range(y0, y1 + 1):
-            jj = wrap_index(j, ny, py)
-            if jj < 0:
-                continue
-            for i in range(x0, x1 + 1):
-                ii = wrap_index(i, nx, px)
-                if ii < 0:
-                    continue
-                eps = cell_fraction(float(i) - c[0], float(j) - c[1], float(k) - c[2], r, samples)
-                if eps > 0.0:
-                    e = psm_index[(kk * ny + jj) * nx + ii]
-                    if e >= 0:
-                        s = wp.atomic_add(entry_fill, e, 1)
-                        if s < slots:
-                            psm_particle[e, s] = p
-                            psm_eps[e, s] = eps
-                        else:
-                            wp.atomic_add(overflow, 1, 1)
+    b = box_cell(c, r, t, span, nx, ny, nz, px, py, pz)
+    if b[3] >= 0:
+        eps = cell_fraction(float(b[0]) - c[0], float(b[1]) - c[1], float(b[2]) - c[2], r, samples)
+        if eps > 0.0:
+            e = psm_index[b[3]]
+            if e >= 0:
+                s = wp.atomic_add(entry_fill, e, 1)
+                if s < slots:
+                    psm_particle[e, s] = p
+                    psm_eps[e, s] = eps
+                else:
+                    wp.atomic_add(overflow, 1, 1)
 
 
 @wp.kernel(enable_backward=False)

@@ -48,8 +48,11 @@ class PsmLattice:
         self.origin = wp.vec3(*[float(o) for o in origin])
         self.subsamples = int(subsamples)
         nx, ny, nz = model.shape
+        r = (max_radius_m / dx) if max_radius_m else 0.5 * min(nx, ny, nz)
+        # voxelisation threads per grain: every cell a grain of radius ≤ r can touch
+        self.span = vk.box_span(r)
+        self._max_radius_lu = float(r)
         if capacity is None:
-            r = (max_radius_m / dx) if max_radius_m else 0.5 * min(nx, ny, nz)
             capacity = int(self.n * (2.0 * r + 2.0) ** 3 * 0.75) + 64
             capacity = min(capacity, model.cell_count)
         self.capacity = int(capacity)
@@ -59,7 +62,7 @@ class PsmLattice:
         self.cell_count = wp.zeros(model.cell_count, dtype=wp.int32, device=d)
         self.entry_fill = wp.zeros(self.capacity, dtype=wp.int32, device=d)
         self.n_entries = wp.zeros(1, dtype=wp.int32, device=d)
-        self.overflow = wp.zeros(2, dtype=wp.int32, device=d)
+        self.overflow = wp.zeros(3, dtype=wp.int32, device=d)  # [cells, slots, grains beyond max_radius]
         self.force_lu = wp.zeros(max(self.n, 1), dtype=wp.vec3, device=d)
         self.torque_lu = wp.zeros(max(self.n, 1), dtype=wp.vec3, device=d)
         self._host_voxelisations = 0  # counters: a frozen bed must stay at 1
@@ -92,13 +95,14 @@ class PsmLattice:
         if check:
             self.overflow.zero_()  # else the flags accumulate until check_overflow()
         nx, ny, nz, px, py, pz = self._dims
-        wp.launch(vk.mark_cells, dim=self.n, inputs=[a.particle_pos, self.radius_lu, nx, ny, nz, px, py, pz],
-                  outputs=[self.cell_count], device=d)
+        box = (self.n, self.span**3)
+        wp.launch(vk.mark_cells, dim=box, inputs=[a.particle_pos, self.radius_lu, nx, ny, nz, px, py, pz, self.span],
+                  outputs=[self.cell_count, self.overflow], device=d)
         wp.launch(vk.assign_entries, dim=self.model.cell_count,
                   inputs=[self.cell_count, self.capacity], outputs=[self.n_entries, a.psm_index, a.psm_cell,
                                                                     self.overflow], device=d)
-        wp.launch(vk.fill_entries, dim=self.n,
-                  inputs=[a.particle_pos, self.radius_lu, nx, ny, nz, px, py, pz, self.subsamples, PSM_SLOTS,
+        wp.launch(vk.fill_entries, dim=box,
+                  inputs=[a.particle_pos, self.radius_lu, nx, ny, nz, px, py, pz, self.subsamples, PSM_SLOTS, self.span,
                           a.psm_index, self.entry_fill, a.psm_particle, a.psm_eps, self.overflow], device=d)
         if self.model.moving_solids:
             from .flows import FULLY_COVERED
@@ -127,6 +131,9 @@ class PsmLattice:
         if ov[0] > 0:
             raise LbmDemError(f"partially saturated cell list overflowed by {int(ov[0])} cells "
                               f"(capacity {self.capacity}); pass a larger capacity")
+        if ov[2] > 0:
+            raise LbmDemError(f"{int(ov[2])} grains are larger than the max_radius_m this lattice was built for "
+                              f"({self._max_radius_lu * self.dx:.4g} m): pass the largest radius")
         if ov[1] > 0:
             raise LbmDemError(f"{int(ov[1])} cell slots overflowed: more than {PSM_SLOTS} grains share a cell "
                               f"(grains overlap too much for this resolution)")
