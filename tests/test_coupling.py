@@ -293,3 +293,35 @@ def test_force_reduction_matches_a_direct_sum():
     finally:
         coupling.FORCE_CHUNK = 8
     np.testing.assert_allclose(f1, f8, rtol=1e-4, atol=1e-3)
+
+
+def test_grain_larger_than_the_lattice_was_built_for_is_an_error():
+    # the voxeliser's threads cover the bounding box of the largest grain the lattice was built
+    # for; a larger grain would lose cells silently, so it is an error that names the radius
+    from warp_lbmdem import LbmDemError
+    from warp_lbmdem.coupling import PsmLattice
+    from warp_lbmdem.lbm import FluidModel
+
+    model = FluidModel(shape=(16, 16, 16), psm=True, device=DEVICE)
+    psm = PsmLattice(model, 1, dx=1.0, dt=1.0, max_radius_m=2.0)
+    d = model.device
+    z = wp.zeros(1, dtype=wp.vec3, device=d)
+    centre = wp.array([[8.0, 8.0, 8.0]], dtype=wp.vec3, device=d)
+    psm.update(centre, z, z, wp.array([2.0], dtype=float, device=d))  # as built: fine
+    with pytest.raises(LbmDemError, match="max_radius_m"):
+        psm.update(centre, z, z, wp.array([3.5], dtype=float, device=d))
+
+
+def test_partially_saturated_list_overflow_is_an_error():
+    # a cell list too small for the grains is reported, not silently truncated (this check read
+    # its flags through a view that its own reset cleared on the CPU, until 2026-12-15)
+    from warp_lbmdem import LbmDemError
+    from warp_lbmdem.coupling import PsmLattice
+    from warp_lbmdem.lbm import FluidModel
+
+    model = FluidModel(shape=(16, 16, 16), psm=True, device=DEVICE)
+    psm = PsmLattice(model, 1, dx=1.0, dt=1.0, max_radius_m=3.0, capacity=20)
+    d = model.device
+    z = wp.zeros(1, dtype=wp.vec3, device=d)
+    with pytest.raises(LbmDemError, match="capacity 20"):
+        psm.update(wp.array([[8.0, 8.0, 8.0]], dtype=wp.vec3, device=d), z, z, wp.array([3.0], dtype=float, device=d))

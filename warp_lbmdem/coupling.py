@@ -126,7 +126,7 @@ class PsmLattice:
 
     def check_overflow(self):
         """Raise if a voxelisation since the last check overflowed the cell list or a cell's slots."""
-        ov = self.overflow.numpy()
+        ov = self.overflow.numpy().copy()  # on the CPU numpy() is a view, which zero_() would clear
         self.overflow.zero_()
         if ov[0] > 0:
             raise LbmDemError(f"partially saturated cell list overflowed by {int(ov[0])} cells "
