@@ -88,6 +88,9 @@ class StepConfig:
     psm_omega: str = "particle"  # particle: f_-i^eq(rho, U_p); source: f_-i^eq(rho, u_f)
     macro: bool = False  # write rho and u of every cell
     moving_solid: bool = False  # flags 2/4/5 mark cells covered by moving grains (moving bounce-back nodes)
+    fixed_grains: bool = False  # grains never move (U_p = 0, ε fixed): the PSM term needs no grain data
+    exchange: bool = True  # write the momentum exchange per grain slot (hydrodynamic forces)
+    mask: bool = False  # read a per-cell bit mask of bounce-back links instead of 18 neighbour flags
 
     @property
     def storage_dtype(self):
@@ -124,6 +127,9 @@ def make_step_kernel(cfg: StepConfig):
     MACRO = cfg.macro
     FP16 = cfg.precision == "fp16"
     K = PSM_SLOTS
+    FIXED = cfg.fixed_grains and PSM and not MOVING
+    EXCHANGE = cfg.exchange or not FIXED
+    MASK = cfg.mask and SOLID and not MOVING
     PERIODIC = (PX, PY, PZ)
     # axes that end in a bounce-back wall (non periodic, not the Zou-He axis)
     WALL = tuple((not PERIODIC[a]) and a != BCA for a in range(3))
@@ -223,12 +229,22 @@ def make_step_kernel(cfg: StepConfig):
         rho_out: wp.array(dtype=C),
         u_out: wp.array(dtype=V3),
         psm_exchange: wp.array2d(dtype=wp.vec3),
+        link_mask: wp.array(dtype=wp.uint32),
     ):
         tz, y, x = wp.tid()
         z = tz + z0
         cell = (z * ny + y) * nx + x
         fl = wp.uint8(0)
-        if wp.static(SOLID):
+        lm = wp.uint32(0)
+        if wp.static(MASK):
+            # bit 0: the cell is solid; bit q: the link to the node it pulls direction q from is solid
+            lm = link_mask[cell]
+            if (lm & wp.uint32(1)) != wp.uint32(0):
+                if wp.static(MACRO):
+                    rho_out[cell] = C(1.0)
+                    u_out[cell] = V3()
+                return
+        if wp.static(SOLID and not MASK):
             fl = flags[cell]
             skip = fl != wp.uint8(0)
             if wp.static(MOVING):
@@ -329,54 +345,82 @@ def make_step_kernel(cfg: StepConfig):
                     bounce = bounce or sy < 0
                 if wp.static(WALL[2] and E[q][2] != 0):
                     bounce = bounce or sz < 0
-            if not unknown:
-                src = (sz * ny + sy) * nx + sx
-                moving_wall = False
+            if wp.static(not MOVING):
+                # one load from a selected address, no branch: the thread's 19 loads do not wait on
+                # its neighbour flags (a bounce reads the opposite population of this cell; an
+                # unknown Zou-He population is rebuilt below, and reads this cell meanwhile)
                 if wp.static(SOLID and q != 0):
-                    if not bounce:
-                        fs = flags[src]
-                        if wp.static(MOVING):
-                            moving_wall = fs == wp.uint8(2) or fs == wp.uint8(4)
-                            bounce = fs == wp.uint8(1)
-                        else:
-                            bounce = fs != wp.uint8(0)
-                if wp.static(MOVING and q != 0):
-                    if moving_wall:
-                        # moving bounce-back (Ladd 1994) at the link's midpoint, velocity of the grain
-                        # that covers the source node; 2 (f - w) + 6 w e.U_w along e_q goes to that grain
-                        es = psm_index[src]
-                        pw = psm_particle[es, 0]
-                        mid = wp.vec3(float(x) + 0.5 - 0.5 * float(wp.static(E[q][0])),
-                                      float(y) + 0.5 - 0.5 * float(wp.static(E[q][1])),
-                                      float(z) + 0.5 - 0.5 * float(wp.static(E[q][2])))
-                        uw = grain_velocity_at(mid, pw, particle_pos, particle_vel, particle_omega, nx, ny, nz,
-                                               wp.static(int(PX)), wp.static(int(PY)), wp.static(int(PZ)))
-                        euw = C(wp.static(float(E[q][0])) * uw[0] + wp.static(float(E[q][1])) * uw[1] +
-                                wp.static(float(E[q][2])) * uw[2])
-                        fo = C(f_in[wp.static(OPP[q]), cell])
-                        g[q] = fo + C(wp.static(6.0 * W[q])) * euw
-                        # without the ambient part 2 w e_q: it sums to zero over a grain's closed
-                        # surface, but not where touching grains hide links from each other, where it
-                        # would press them together with the lattice's ambient pressure ρ0/3
-                        fb = C(2.0) * fo + C(wp.static(6.0 * W[q])) * euw
-                        dl = V3(fb * C(wp.static(float(E[q][0]))), fb * C(wp.static(float(E[q][1]))),
-                                fb * C(wp.static(float(E[q][2]))))
-                        if link_p0 < 0 or link_p0 == pw:
-                            link_p0 = pw
-                            link_m0 = link_m0 + dl
-                        else:
-                            link_p1 = pw
-                            link_m1 = link_m1 + dl
-                if bounce and not moving_wall:
-                    g[q] = C(f_in[wp.static(OPP[q]), cell])
-                    if wp.static(SOLID and PSM and q != 0):
-                        # link to a node wholly inside a grain: the bounce gives the fluid
-                        # 2 f e_q of momentum, which the grain must lose (momentum exchange)
-                        fb = C(2.0) * (g[q] + C(wp.static(W[q])))
-                        mem = mem + V3(fb * C(wp.static(float(E[q][0]))), fb * C(wp.static(float(E[q][1]))),
-                                       fb * C(wp.static(float(E[q][2]))))
-                if not bounce and not moving_wall:
-                    g[q] = C(f_in[q, src])
+                    if wp.static(MASK):
+                        bounce = bounce or (lm & wp.uint32(wp.static(1 << q))) != wp.uint32(0)
+                    else:
+                        if not bounce and not unknown:
+                            bounce = flags[(sz * ny + sy) * nx + sx] != wp.uint8(0)
+                row = wp.static(q)
+                col = cell
+                if wp.static(outside_bc(q) or outside_wall(q) or (SOLID and q != 0)):
+                    row = wp.where(bounce, wp.static(OPP[q]), wp.static(q))
+                    col = wp.where(bounce or unknown, cell, (sz * ny + sy) * nx + sx)
+                else:
+                    col = (sz * ny + sy) * nx + sx
+                v = C(f_in[row, col])
+                if wp.static(outside_bc(q)):
+                    v = wp.where(unknown, C(0.0), v)
+                g[q] = v
+                if wp.static(SOLID and PSM and q != 0):
+                    # link to a node wholly inside a grain: the bounce gives the fluid
+                    # 2 f e_q of momentum, which the grain must lose (momentum exchange)
+                    fb = wp.where(bounce, C(2.0) * (v + C(wp.static(W[q]))), C(0.0))
+                    mem = mem + V3(fb * C(wp.static(float(E[q][0]))), fb * C(wp.static(float(E[q][1]))),
+                                   fb * C(wp.static(float(E[q][2]))))
+            else:
+                if not unknown:
+                    src = (sz * ny + sy) * nx + sx
+                    moving_wall = False
+                    if wp.static(SOLID and q != 0):
+                        if not bounce:
+                            fs = flags[src]
+                            if wp.static(MOVING):
+                                moving_wall = fs == wp.uint8(2) or fs == wp.uint8(4)
+                                bounce = fs == wp.uint8(1)
+                            else:
+                                bounce = fs != wp.uint8(0)
+                    if wp.static(MOVING and q != 0):
+                        if moving_wall:
+                            # moving bounce-back (Ladd 1994) at the link's midpoint, velocity of the grain
+                            # that covers the source node; 2 (f - w) + 6 w e.U_w along e_q goes to that grain
+                            es = psm_index[src]
+                            pw = psm_particle[es, 0]
+                            mid = wp.vec3(float(x) + 0.5 - 0.5 * float(wp.static(E[q][0])),
+                                          float(y) + 0.5 - 0.5 * float(wp.static(E[q][1])),
+                                          float(z) + 0.5 - 0.5 * float(wp.static(E[q][2])))
+                            uw = grain_velocity_at(mid, pw, particle_pos, particle_vel, particle_omega, nx, ny, nz,
+                                                   wp.static(int(PX)), wp.static(int(PY)), wp.static(int(PZ)))
+                            euw = C(wp.static(float(E[q][0])) * uw[0] + wp.static(float(E[q][1])) * uw[1] +
+                                    wp.static(float(E[q][2])) * uw[2])
+                            fo = C(f_in[wp.static(OPP[q]), cell])
+                            g[q] = fo + C(wp.static(6.0 * W[q])) * euw
+                            # without the ambient part 2 w e_q: it sums to zero over a grain's closed
+                            # surface, but not where touching grains hide links from each other, where it
+                            # would press them together with the lattice's ambient pressure ρ0/3
+                            fb = C(2.0) * fo + C(wp.static(6.0 * W[q])) * euw
+                            dl = V3(fb * C(wp.static(float(E[q][0]))), fb * C(wp.static(float(E[q][1]))),
+                                    fb * C(wp.static(float(E[q][2]))))
+                            if link_p0 < 0 or link_p0 == pw:
+                                link_p0 = pw
+                                link_m0 = link_m0 + dl
+                            else:
+                                link_p1 = pw
+                                link_m1 = link_m1 + dl
+                    if bounce and not moving_wall:
+                        g[q] = C(f_in[wp.static(OPP[q]), cell])
+                        if wp.static(SOLID and PSM and q != 0):
+                            # link to a node wholly inside a grain: the bounce gives the fluid
+                            # 2 f e_q of momentum, which the grain must lose (momentum exchange)
+                            fb = C(2.0) * (g[q] + C(wp.static(W[q])))
+                            mem = mem + V3(fb * C(wp.static(float(E[q][0]))), fb * C(wp.static(float(E[q][1]))),
+                                           fb * C(wp.static(float(E[q][2]))))
+                    if not bounce and not moving_wall:
+                        g[q] = C(f_in[q, src])
 
         # Zou-He faces
         if wp.static(BC_LOW != "none"):
@@ -425,21 +469,22 @@ def make_step_kernel(cfg: StepConfig):
                     p = psm_particle[entry, k]
                     if p >= 0 and eps_total > C(0.0):
                         b_slot[k] = b_total * C(psm_eps[entry, k]) / eps_total
-                        r = centre - particle_pos[p]
-                        # minimum image on periodic axes (the voxeliser's rule)
-                        r = wp.vec3(wrap_min_image(r[0], nx, wp.static(int(PX))),
-                                    wrap_min_image(r[1], ny, wp.static(int(PY))),
-                                    wrap_min_image(r[2], nz, wp.static(int(PZ))))
-                        vp = particle_vel[p] + wp.cross(particle_omega[p], r)
-                        vpc = V3(C(vp[0]), C(vp[1]), C(vp[2]))
-                        if k == 0:
-                            up_slot0 = vpc
-                        if k == 1:
-                            up_slot1 = vpc
-                        if k == 2:
-                            up_slot2 = vpc
-                        if k == 3:
-                            up_slot3 = vpc
+                        if wp.static(not FIXED):
+                            r = centre - particle_pos[p]
+                            # minimum image on periodic axes (the voxeliser's rule)
+                            r = wp.vec3(wrap_min_image(r[0], nx, wp.static(int(PX))),
+                                        wrap_min_image(r[1], ny, wp.static(int(PY))),
+                                        wrap_min_image(r[2], nz, wp.static(int(PZ))))
+                            vp = particle_vel[p] + wp.cross(particle_omega[p], r)
+                            vpc = V3(C(vp[0]), C(vp[1]), C(vp[2]))
+                            if k == 0:
+                                up_slot0 = vpc
+                            if k == 1:
+                                up_slot1 = vpc
+                            if k == 2:
+                                up_slot2 = vpc
+                            if k == 3:
+                                up_slot3 = vpc
 
         # moments
         drho = C(0.0)
@@ -508,7 +553,48 @@ def make_step_kernel(cfg: StepConfig):
                     out[q] = out[q] + s_sym + s_anti
                     out[qb] = out[qb] + s_sym - s_anti
 
-        if wp.static(PSM):
+        if wp.static(FIXED):
+            if entry >= 0:
+                # grains at rest (U_p = 0): every slot's Omega^s is the same, so the cell takes
+                # B Omega^s once and the slots share the exchanged momentum by their ε
+                #   Omega_q = g_qb - g_q + geq_q(0) - geq_qb(U_f or 0)
+                ms = V3()
+                if wp.static(not OMEGA_P):
+                    out[0] = out[0] + b_total * C(wp.static(W[0])) * rho * usq15
+                geq_rest = drho
+                for q in range(1, Q):
+                    if wp.static(q % 2 == 1):
+                        qb = wp.static(OPP[q])
+                        ex = C(wp.static(float(E[q][0])))
+                        ey = C(wp.static(float(E[q][1])))
+                        ez = C(wp.static(float(E[q][2])))
+                        w = C(wp.static(W[q]))
+                        om_q = g[qb] - g[q]
+                        om_qb = g[q] - g[qb]
+                        if wp.static(not OMEGA_P):
+                            euf = ex * ux + ey * uy + ez * uz
+                            g0_eq = w * (drho - rho * usq15)
+                            om_q = om_q + w * geq_rest - (g0_eq + w * rho * (C(-3.0) * euf + C(4.5) * euf * euf))
+                            om_qb = om_qb + w * geq_rest - (g0_eq + w * rho * (C(3.0) * euf + C(4.5) * euf * euf))
+                        out[q] = out[q] + b_total * om_q
+                        out[qb] = out[qb] + b_total * om_qb
+                        d = b_total * (om_q - om_qb)
+                        ms = ms + V3(d * ex, d * ey, d * ez)
+                full = b_total >= C(1.0)
+                if full:
+                    # wholly inside grains at rest: equilibrium at rest, the momentum -j to the grains
+                    for q in range(Q):
+                        out[q] = C(wp.static(W[q])) * drho
+                    ms = -V3(jx, jy, jz)
+                if wp.static(EXCHANGE):
+                    for k in range(K):
+                        share = C(0.0)
+                        if b_total > C(0.0):
+                            share = b_slot[k] / b_total
+                        xch = (ms + mem) * share
+                        psm_exchange[entry, k] = wp.vec3(float(xch[0]), float(xch[1]), float(xch[2]))
+
+        if wp.static(PSM and not FIXED):
             if entry >= 0:
                 s0 = int(-1)
                 s1 = int(-1)
@@ -643,3 +729,38 @@ def make_step_kernel(cfg: StepConfig):
                 f_out[q, cell] = S(out[q])
 
     return stream_collide
+
+
+@wp.kernel(enable_backward=False)
+def build_link_mask(flags: wp.array(dtype=wp.uint8), nx: int, ny: int, nz: int, px: int, py: int, pz: int,
+                    src_offsets: wp.array(dtype=wp.vec3i), link_mask: wp.array(dtype=wp.uint32)):
+    """Bit 0: the cell is solid; bit q (1..18): the node the pull reads direction q from
+    (x + src_offsets[q]) is solid.  Links leaving a non-periodic axis stay 0 (the kernel's
+    coordinates handle walls and Zou-He faces)."""
+    z, y, x = wp.tid()
+    cell = (z * ny + y) * nx + x
+    m = wp.uint32(0)
+    if flags[cell] != wp.uint8(0):
+        m = wp.uint32(1)
+    for q in range(1, src_offsets.shape[0]):
+        o = src_offsets[q]
+        sx = x + o[0]
+        sy = y + o[1]
+        sz = z + o[2]
+        inside = True
+        if px != 0:
+            sx = (sx + nx) % nx
+        elif sx < 0 or sx >= nx:
+            inside = False
+        if py != 0:
+            sy = (sy + ny) % ny
+        elif sy < 0 or sy >= ny:
+            inside = False
+        if pz != 0:
+            sz = (sz + nz) % nz
+        elif sz < 0 or sz >= nz:
+            inside = False
+        if inside:
+            if flags[(sz * ny + sy) * nx + sx] != wp.uint8(0):
+                m = m | (wp.uint32(1) << wp.uint32(q))
+    link_mask[cell] = m

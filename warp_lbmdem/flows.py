@@ -209,7 +209,8 @@ def sc_array_psm(cells_per_diameter=16, solid_fraction=0.216, tau=1.0, collision
     nu = (tau - 0.5) / 3.0
     g = u_target * nu / (n * n / 50.0)
     model = FluidModel(shape=(n, n, n), tau=tau, collision=collision, precision=precision, psm=True,
-                       psm_weighting=psm_weighting, psm_omega=psm_omega, body_force=(g, 0.0, 0.0), device=device)
+                       psm_weighting=psm_weighting, psm_omega=psm_omega, body_force=(g, 0.0, 0.0), fixed_grains=True,
+                       device=device)
     psm = PsmLattice(model, 1, dx=1.0, dt=1.0, subsamples=subsamples, max_radius_m=a)
     d = model.device
     zero = wp.zeros(1, dtype=wp.vec3, device=d)

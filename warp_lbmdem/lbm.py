@@ -22,7 +22,7 @@ import warp as wp
 
 from .errors import SceneError, StabilityError
 from .kernels import collide_stream, reduce
-from .kernels.collide_stream import PSM_SLOTS, StepConfig, make_step_kernel
+from .kernels.collide_stream import PSM_SLOTS, StepConfig, build_link_mask, make_step_kernel
 from .kernels.lattice import CS2, E, Q, W
 from .units import check_tau, omega_minus_from_lambda
 
@@ -87,6 +87,8 @@ class FluidModel:
     psm_weighting: str = "nt"
     psm_omega: str = "particle"  # f_-i^eq(U_p): Zick-Homsy within 3 % at 16 cells/d; "source" is -4..-10 %
     moving_solids: bool = False  # cells wholly inside moving grains become moving bounce-back nodes
+    fixed_grains: bool = False  # the partially saturated cells' grains never move (U_p = 0): a lighter kernel
+    psm_exchange: bool = True  # write the momentum exchange (False: no hydrodynamic forces are read)
     device: object = None
     flags: wp.array = field(init=False, repr=False)
 
@@ -188,6 +190,9 @@ class FluidModel:
             psm_omega=self.psm_omega,
             macro=macro,
             moving_solid=self.moving_solids,
+            fixed_grains=bool(self.fixed_grains) and self.psm and not self.moving_solids,
+            exchange=bool(self.psm_exchange),
+            mask=self.solid is not None and not self.moving_solids,
         )
 
     def state(self, rho=1.0, u=(0.0, 0.0, 0.0)):
@@ -287,6 +292,15 @@ class FluidSolver:
         # [step, seed of that step's stochastic rounding]: advanced on the device after each fp16
         # step, so a captured graph draws fresh dither every replay
         self._seed = wp.zeros(2, dtype=wp.int32, device=d)
+        self._link_mask = wp.zeros(1, dtype=wp.uint32, device=d)
+        if model.step_config().mask:
+            nx, ny, nz = model.shape
+            p = model.periodic
+            offsets = wp.array([wp.vec3i(*[-e for e in E[q]]) for q in range(Q)], dtype=wp.vec3i, device=d)
+            self._link_mask = wp.zeros(model.cell_count, dtype=wp.uint32, device=d)
+            wp.launch(build_link_mask, dim=(nz, ny, nx), inputs=[model.flags, nx, ny, nz, int(p[0]), int(p[1]),
+                                                                 int(p[2]), offsets], outputs=[self._link_mask],
+                      device=d)
         self._advance = None
         self._steps = 0
 
@@ -331,6 +345,7 @@ class FluidSolver:
             state_out.rho if macro else self._dummy_rho,
             state_out.u if macro else self._dummy_u,
             p.psm_exchange,
+            self._link_mask,
         ]
 
     # indices of the kernel's scalar parameters that may change between steps (see _inputs)

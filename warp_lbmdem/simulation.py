@@ -269,7 +269,8 @@ class Simulation:
                                       periodic=(periodic_lat, periodic_lat, False), bc_axis=2, bc_low="pressure",
                                       bc_high="pressure", rho_low=self.rho_low, rho_high=self.rho_high, psm=True,
                                       psm_weighting=sc.fluid.psm_weighting, psm_omega=sc.fluid.psm_omega,
-                                      moving_solids=self._moving_solids(), device=self.device)
+                                      moving_solids=self._moving_solids(), fixed_grains=self.frozen,
+                                      psm_exchange=not self.frozen, device=self.device)
         self.bed_bottom = bed_bottom
         self.bed_height0 = self._bed_height(pos, radii)
         box = None
@@ -342,7 +343,7 @@ class Simulation:
                                       magic_lambda=sc.fluid.magic_lambda, precision=sc.fluid.precision,
                                       body_force=(0.0, 0.0, units.acceleration_to_lattice(acc)), psm=True,
                                       psm_weighting=sc.fluid.psm_weighting, psm_omega=sc.fluid.psm_omega,
-                                      device=self.device)
+                                      fixed_grains=True, device=self.device)
         self.planes = None
         self._init_grains(np.array([[L / 2, L / 2, L / 2]]), np.array([a_m]), moving=False)
         self._init_fluid()
