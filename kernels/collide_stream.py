@@ -31,7 +31,7 @@ from functools import lru_cache
 import warp as wp
 
 from .lattice import E, OPP, Q, W, vec19
-from .voxelize import wrap_min_image
+from .voxelize import wrap_index, wrap_min_image
 
 PSM_SLOTS = 4  # particles that may share one partially saturated cell
 
@@ -156,6 +156,17 @@ def make_step_kernel(cfg: StepConfig):
             jy += fq * C(wp.static(float(E[q][1])))
             jz += fq * C(wp.static(float(E[q][2])))
         return V4(d, jx, jy, jz)
+
+    @wp.func
+    def pick_slot(k: int, a: V3, b: V3, c: V3, d: V3) -> V3:
+        """The vector of grain slot k (slots live in registers, not an indexable array)."""
+        if k == 1:
+            return b
+        if k == 2:
+            return c
+        if k == 3:
+            return d
+        return a
 
     @wp.func
     def zou_he(g: V19, sgn: int, rho_bc: C, u_bc: V3, velocity_bc: int) -> V19:
@@ -621,13 +632,7 @@ def make_step_kernel(cfg: StepConfig):
                     my = C(0.0)
                     mz = C(0.0)
                     if bk > C(0.0):
-                        upk = up_slot0
-                        if k == 1:
-                            upk = up_slot1
-                        if k == 2:
-                            upk = up_slot2
-                        if k == 3:
-                            upk = up_slot3
+                        upk = pick_slot(k, up_slot0, up_slot1, up_slot2, up_slot3)
                         upsq15 = C(1.5) * wp.dot(upk, upk)
                         if wp.static(not OMEGA_P):
                             # rest population: Omega_0 = f0eq(U_p) - f0eq(U_f) (zero in the U_p variant);
@@ -744,23 +749,10 @@ def build_link_mask(flags: wp.array(dtype=wp.uint8), nx: int, ny: int, nz: int, 
         m = wp.uint32(1)
     for q in range(1, src_offsets.shape[0]):
         o = src_offsets[q]
-        sx = x + o[0]
-        sy = y + o[1]
-        sz = z + o[2]
-        inside = True
-        if px != 0:
-            sx = (sx + nx) % nx
-        elif sx < 0 or sx >= nx:
-            inside = False
-        if py != 0:
-            sy = (sy + ny) % ny
-        elif sy < 0 or sy >= ny:
-            inside = False
-        if pz != 0:
-            sz = (sz + nz) % nz
-        elif sz < 0 or sz >= nz:
-            inside = False
-        if inside:
+        sx = wrap_index(x + o[0], nx, px)
+        sy = wrap_index(y + o[1], ny, py)
+        sz = wrap_index(z + o[2], nz, pz)
+        if sx >= 0 and sy >= 0 and sz >= 0:
             if flags[(sz * ny + sy) * nx + sx] != wp.uint8(0):
                 m = m | (wp.uint32(1) << wp.uint32(q))
     link_mask[cell] = m

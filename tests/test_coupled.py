@@ -55,6 +55,8 @@ def test_settling_sphere_terminal_velocity():
     sim, res = run_settling(quick=True)
     assert sim.dem_substeps >= 1
     ex = res.extra
+    # the regime the reference is taken in (Schiller–Naumann holds for Re < 800; the scene is
+    # built for Re ≈ 10): the physics check against the reference is the velocity error below
     assert 1.0 < ex["terminal_reynolds"] < 30.0
     w = np.asarray(sim.history["settling_velocity_m_s"])
     assert np.all(np.isfinite(w)) and w[-1] < 0.0  # it falls
