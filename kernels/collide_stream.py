@@ -91,6 +91,7 @@ class StepConfig:
     fixed_grains: bool = False  # grains never move (U_p = 0, ε fixed): the PSM term needs no grain data
     exchange: bool = True  # write the momentum exchange per grain slot (hydrodynamic forces)
     mask: bool = False  # read a per-cell bit mask of bounce-back links instead of 18 neighbour flags
+    fp16_rounding: str = "stochastic"  # stochastic | nearest (biased: slow modes stagnate; a speed probe)
 
     @property
     def storage_dtype(self):
@@ -126,6 +127,9 @@ def make_step_kernel(cfg: StepConfig):
     OMEGA_P = cfg.psm_omega == "particle"
     MACRO = cfg.macro
     FP16 = cfg.precision == "fp16"
+    if cfg.fp16_rounding not in ("stochastic", "nearest"):
+        raise ValueError(f"fp16_rounding must be 'stochastic' or 'nearest', got {cfg.fp16_rounding!r}")
+    DITHER = FP16 and cfg.fp16_rounding == "stochastic"
     K = PSM_SLOTS
     FIXED = cfg.fixed_grains and PSM and not MOVING
     EXCHANGE = cfg.exchange or not FIXED
@@ -709,7 +713,7 @@ def make_step_kernel(cfg: StepConfig):
                                 xch = xch + jr
                         psm_exchange[entry, k] = wp.vec3(float(xch[0]), float(xch[1]), float(xch[2]))
 
-        if wp.static(FP16):
+        if wp.static(DITHER):
             # stochastic rounding: a uniform dither of one fp16 ulp before round-to-nearest makes
             # the stored value unbiased, so slow modes whose change per step is below an ulp do not
             # stagnate (plain rounding freezes a Poiseuille profile ~4 % off at tau = 0.8).  The ulp

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU session stages, run after the warp wheel is installed in ~/site (docs/performance.md, "GPU session").
 # usage: bash scripts/gpu_session.sh STAGE...
-#   info lbm graphs dem coupled frozen fluidization perf all validate quick
+#   info lbm graphs dem coupled frozen fluidization perf experiments frozen_old all validate quick
 # A packing made on the CPU (gpu_inputs/default_packing.npz, carried) spares the GPU the packing run.
 # Each stage logs under $OUT and has its own timeout, so a slow stage cannot cost the others' results.
 export PYTHONPATH=~/site:$PWD:$PYTHONPATH PYTHONUNBUFFERED=1
@@ -46,6 +46,13 @@ while True:  # the commands' JSON documents one after the other
 print(format_table(rows))
 PY
           ;;
+    experiments) timeout ${EXP_S:-120} python3 scripts/gpu_experiments.py 256 2>&1 | grep '^{' | tee "$OUT/experiments.txt" ;;
+    frozen_old) # the frozen bed with the kernel tree in gpu_inputs/pre_fast (an older commit's
+                # warp_lbmdem/ and kernels/), for a same-card comparison
+                ( cd gpu_inputs/pre_fast && PYTHONPATH=~/site:$PWD timeout ${FROZEN_S:-120} $L bench coupled \
+                    --bed frozen --cells-per-diameter 36 --device cuda:0 --json --packing ../default_packing.npz ) \
+                  > "$OUT/frozen_old.json" 2> "$OUT/frozen_old.err"; tail -2 "$OUT/frozen_old.err"
+                grep -o '"seconds_per_step[^,]*\|"fluid_seconds[^,]*\|"kernel_registers[^,]*' "$OUT/frozen_old.json" ;;
     all) timeout ${ALL_S:-420} $L bench all --device cuda:0 --json $PK > "$OUT/bench_all.json" 2> "$OUT/bench_all.err"
          echo "bench all rc $?"; tail -5 "$OUT/bench_all.err"
          python3 -c "import json,sys; from warp_lbmdem.bench import format_table; print(format_table(json.load(open(sys.argv[1]))))" \

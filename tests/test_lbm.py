@@ -1,5 +1,6 @@
 """Fluid solver: analytic flows, τ-independence, conservation, precision, stability at the extremes."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -7,7 +8,8 @@ import pytest
 import warp as wp
 
 from warp_lbmdem import StabilityError
-from warp_lbmdem import flows
+from warp_lbmdem import flows, lbm
+from warp_lbmdem.kernels.collide_stream import make_step_kernel
 from warp_lbmdem.lbm import FluidModel, FluidSolver
 from warp_lbmdem.units import LatticeUnits
 
@@ -42,6 +44,20 @@ def test_square_duct_trt_accuracy_and_order():
 def test_fp16_storage_poiseuille():
     r = flows.poiseuille_plane(height=16, tau=0.8, precision="fp16", tol=1e-3)
     assert r["l2"] < 0.03
+
+
+def test_fp16_round_to_nearest_stagnates(monkeypatch):
+    """Why fp16 storage rounds stochastically: round-to-nearest (the kernel's speed probe,
+    StepConfig.fp16_rounding) freezes the profile percents off; the dither does not."""
+    orig = lbm.FluidModel.step_config
+    monkeypatch.setattr(lbm.FluidModel, "step_config",
+                        lambda self, macro=False: dataclasses.replace(orig(self, macro), fp16_rounding="nearest"))
+    nearest = flows.poiseuille_plane(height=16, tau=0.8, precision="fp16", tol=1e-3)["l2"]
+    monkeypatch.setattr(lbm.FluidModel, "step_config", orig)
+    stochastic = flows.poiseuille_plane(height=16, tau=0.8, precision="fp16", tol=1e-3)["l2"]
+    assert nearest > 0.01 and nearest > 10.0 * stochastic, (nearest, stochastic)
+    with pytest.raises(ValueError, match="fp16_rounding"):
+        make_step_kernel(dataclasses.replace(orig(lbm.FluidModel(shape=(4, 4, 4))), fp16_rounding="floor"))
 
 
 def test_fp64_poiseuille_exact():

@@ -1,0 +1,22 @@
+"""GPU probes that are not product benchmarks (docs/performance.md log): the fp16 kernel with
+round-to-nearest instead of stochastic rounding (its ceiling without the dither), beside fp32 and
+the stochastic fp16 of the same run.  One JSON row per variant on stdout and in $OUT/experiments.json."""
+import dataclasses, json, os, sys
+import warp as wp
+wp.init()
+from warp_lbmdem import lbm
+from warp_lbmdem.bench import bench_lbm
+
+size = int(sys.argv[1]) if len(sys.argv) > 1 else 256
+orig = lbm.FluidModel.step_config
+rows = []
+for prec, rounding in (("fp32", "stochastic"), ("fp16", "stochastic"), ("fp16", "nearest")):
+    lbm.FluidModel.step_config = lambda self, macro=False, r=rounding: dataclasses.replace(
+        orig(self, macro), fp16_rounding=r)
+    row = bench_lbm(size=size, steps=40, precision=prec, device="cuda:0")
+    row["fp16_rounding"] = rounding
+    rows.append(row)
+    print(json.dumps({k: row.get(k) for k in ("precision", "fp16_rounding", "mlups", "fraction_of_copy_bandwidth",
+                                              "kernel_registers", "copy_bandwidth_gb_s")}), flush=True)
+lbm.FluidModel.step_config = orig
+json.dump(rows, open(os.path.join(os.environ.get("OUT", "."), "experiments.json"), "w"), indent=1, default=float)
