@@ -91,6 +91,7 @@ class StepConfig:
     fixed_grains: bool = False  # grains never move (U_p = 0, ε fixed): the PSM term needs no grain data
     exchange: bool = True  # write the momentum exchange per grain slot (hydrodynamic forces)
     mask: bool = False  # read a per-cell bit mask of bounce-back links instead of 18 neighbour flags
+    compact: bool = False  # with mask (no macro): launch over a list of the fluid cells, not the lattice
     fp16_rounding: str = "stochastic"  # stochastic | nearest (biased: slow modes stagnate; a speed probe)
 
     @property
@@ -134,6 +135,7 @@ def make_step_kernel(cfg: StepConfig):
     FIXED = cfg.fixed_grains and PSM and not MOVING
     EXCHANGE = cfg.exchange or not FIXED
     MASK = cfg.mask and SOLID and not MOVING
+    COMPACT = cfg.compact and MASK and not cfg.macro
     PERIODIC = (PX, PY, PZ)
     # axes that end in a bounce-back wall (non periodic, not the Zou-He axis)
     WALL = tuple((not PERIODIC[a]) and a != BCA for a in range(3))
@@ -245,13 +247,23 @@ def make_step_kernel(cfg: StepConfig):
         u_out: wp.array(dtype=V3),
         psm_exchange: wp.array2d(dtype=wp.vec3),
         link_mask: wp.array(dtype=wp.uint32),
+        active: wp.array(dtype=wp.int32),
     ):
         tz, y, x = wp.tid()
         z = tz + z0
+        if wp.static(COMPACT):
+            # launched (1, 1, fluid cells): thread x takes the x-th fluid cell (ascending, so a
+            # warp's loads stay coalesced) and no thread lands inside a grain
+            c = active[x]
+            x = c % nx
+            y = (c // nx) % ny
+            z = c // (nx * ny)
         cell = (z * ny + y) * nx + x
         fl = wp.uint8(0)
         lm = wp.uint32(0)
-        if wp.static(MASK):
+        if wp.static(COMPACT):
+            lm = link_mask[cell]
+        if wp.static(MASK and not COMPACT):
             # bit 0: the cell is solid; bit q: the link to the node it pulls direction q from is solid
             lm = link_mask[cell]
             if (lm & wp.uint32(1)) != wp.uint32(0):

@@ -1,11 +1,13 @@
 """GPU probes that are not product benchmarks (docs/performance.md log): the fp16 kernel with
 round-to-nearest instead of stochastic rounding (its ceiling without the dither), beside fp32 and
-the stochastic fp16 of the same run.  One JSON row per variant on stdout and in $OUT/experiments.json."""
+the stochastic fp16 of the same run; the frozen bed at 36 cells/d launched over the whole lattice
+(FluidSolver.compact_default = False; `perf` measures the default, the fluid-cell list).
+One JSON row per variant on stdout and in $OUT/experiments.json."""
 import dataclasses, json, os, sys
 import warp as wp
 wp.init()
 from warp_lbmdem import lbm
-from warp_lbmdem.bench import bench_lbm
+from warp_lbmdem.bench import bench_coupled, bench_lbm
 
 size = int(sys.argv[1]) if len(sys.argv) > 1 else 256
 orig = lbm.FluidModel.step_config
@@ -19,4 +21,12 @@ for prec, rounding in (("fp32", "stochastic"), ("fp16", "stochastic"), ("fp16", 
     print(json.dumps({k: row.get(k) for k in ("precision", "fp16_rounding", "mlups", "fraction_of_copy_bandwidth",
                                               "kernel_registers", "copy_bandwidth_gb_s")}), flush=True)
 lbm.FluidModel.step_config = orig
+pk = "gpu_inputs/default_packing.npz"
+lbm.FluidSolver.compact_default = False
+row = bench_coupled(cells_per_diameter=36, device="cuda:0", packing=pk if os.path.exists(pk) else None,
+                    bed="frozen")[0]
+row["compact"] = False
+rows.append(row)
+print(json.dumps({k: row.get(k) for k in ("benchmark", "compact", "seconds_per_step", "fluid_fraction_of_empty_box",
+                                          "empty_box_mlups", "kernel_registers")}), flush=True)
 json.dump(rows, open(os.path.join(os.environ.get("OUT", "."), "experiments.json"), "w"), indent=1, default=float)

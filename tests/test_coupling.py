@@ -325,3 +325,38 @@ def test_partially_saturated_list_overflow_is_an_error():
     z = wp.zeros(1, dtype=wp.vec3, device=d)
     with pytest.raises(LbmDemError, match="capacity 20"):
         psm.update(wp.array([[8.0, 8.0, 8.0]], dtype=wp.vec3, device=d), z, z, wp.array([3.0], dtype=float, device=d))
+
+
+@pytest.mark.parametrize("exchange", [True, False])
+def test_fluid_cell_list_launch_matches_the_lattice_launch(exchange):
+    """FluidSolver(compact=True) launches over the fluid cells only (the CUDA default for fixed
+    solids); its populations and exchange equal the whole-lattice launch's bit for bit, here with
+    partially saturated cells of two grains at rest, fully covered bounce-back cells and
+    pressure faces on a non-periodic axis."""
+    from warp_lbmdem.coupling import PsmLattice
+    from warp_lbmdem.flows import FULLY_COVERED
+    from warp_lbmdem.lbm import FluidModel, FluidSolver
+
+    def run(compact):
+        model = FluidModel(shape=(14, 12, 16), tau=0.7, psm=True, fixed_grains=True, psm_exchange=exchange,
+                           periodic=(True, True, False), bc_axis=2, bc_low="pressure", bc_high="pressure",
+                           rho_low=1.002, rho_high=0.998, device="cpu")
+        psm = PsmLattice(model, 2, dx=1.0, dt=1.0, max_radius_m=3.6)
+        zero = wp.zeros(2, dtype=wp.vec3, device="cpu")
+        psm.update(wp.array([[4.0, 6.0, 6.5], [11.0, 5.0, 10.0]], dtype=wp.vec3, device="cpu"), zero, zero,
+                   wp.array([3.6, 3.1], dtype=float, device="cpu"))
+        model.set_solid(psm.solid_fraction() >= FULLY_COVERED)
+        solver = FluidSolver(model, threads=1, compact=compact)
+        a, b = model.state(), model.state()
+        for i in range(30):
+            solver.step(a, b, macro=(i % 10 == 9), psm=psm.arrays)
+            a, b = b, a
+        return solver, a.f.numpy().copy(), psm.arrays.psm_exchange.numpy().copy(), model.solid.sum()
+
+    s0, f0, x0, n_solid = run(False)
+    s1, f1, x1, _ = run(True)
+    assert not s0.compact and s1.compact and n_solid > 0
+    assert s1._n_active == f0.shape[1] - n_solid
+    np.testing.assert_array_equal(f1, f0)
+    np.testing.assert_array_equal(x1, x0)
+    assert np.abs(f0).max() > 1e-4  # the flow is not at rest

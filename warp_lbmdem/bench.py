@@ -207,7 +207,8 @@ def _bench_frozen(scene, device, packing, steps):
             "seconds_per_step": t, "fluid_mlups": fluid_cells / t / 1e6, "lattice_mlups": cells / t / 1e6,
             "empty_box_mlups": empty["mlups"], "fraction_of_empty_box": cells / t / 1e6 / empty["mlups"],
             "fluid_fraction_of_empty_box": fluid_cells / t / 1e6 / empty["mlups"],
-            "psm_cells": sim.psm.entries_used(), **kernel_resources(sim.fluid_solver), "graph_replays": replays,
+            "psm_cells": sim.psm.entries_used(), "fluid_cell_list": sim.fluid_solver.compact,
+            **kernel_resources(sim.fluid_solver), "graph_replays": replays,
             "_packing": packing}
 
 

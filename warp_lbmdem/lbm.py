@@ -12,6 +12,7 @@
 All quantities here are lattice units; :mod:`warp_lbmdem.units` converts.
 """
 
+import dataclasses
 import math
 import os
 from concurrent.futures import ThreadPoolExecutor
@@ -268,12 +269,24 @@ class FluidSolver:
     """Advances a :class:`FluidState` one step with the fused stream-collide kernel.
 
     threads : CPU thread-pool size for slab launches (default: one per core; 1 = single launch).
+    compact : with fixed solids (a frozen bed), launch the steps that write no macroscopic fields
+        over a list of the fluid cells instead of the whole lattice, so no warp carries threads
+        of cells inside grains; default (None): ``FluidSolver.compact_default`` on CUDA, off on
+        the CPU (whose slab threads skip solid cells cheaply).
     """
 
-    def __init__(self, model: FluidModel, threads=None):
+    compact_default = True  # docs/performance.md, log entry 13
+
+    def __init__(self, model: FluidModel, threads=None, compact=None):
         self.model = model
         self.device = model.device
-        self._kernels = {m: make_step_kernel(model.step_config(macro=m)) for m in (False, True)}
+        mask = model.step_config().mask
+        if compact is None:
+            compact = self.compact_default and self.device.is_cuda
+        self.compact = bool(compact) and mask
+        self._kernels = {m: make_step_kernel(dataclasses.replace(model.step_config(macro=m),
+                                                                 compact=self.compact and not m))
+                         for m in (False, True)}
         C = model.compute_dtype
         self._V3 = wp.types.vector(3, C)
         d = self.device
@@ -293,7 +306,8 @@ class FluidSolver:
         # step, so a captured graph draws fresh dither every replay
         self._seed = wp.zeros(2, dtype=wp.int32, device=d)
         self._link_mask = wp.zeros(1, dtype=wp.uint32, device=d)
-        if model.step_config().mask:
+        self._active = wp.zeros(1, dtype=wp.int32, device=d)
+        if mask:
             nx, ny, nz = model.shape
             p = model.periodic
             offsets = wp.array([wp.vec3i(*[-e for e in E[q]]) for q in range(Q)], dtype=wp.vec3i, device=d)
@@ -301,6 +315,10 @@ class FluidSolver:
             wp.launch(build_link_mask, dim=(nz, ny, nx), inputs=[model.flags, nx, ny, nz, int(p[0]), int(p[1]),
                                                                  int(p[2]), offsets], outputs=[self._link_mask],
                       device=d)
+            if self.compact:
+                fluid = np.flatnonzero((self._link_mask.numpy() & 1) == 0).astype(np.int32)
+                self._active = wp.array(fluid if len(fluid) else np.zeros(1, np.int32), dtype=wp.int32, device=d)
+                self._n_active = len(fluid)
         self._advance = None
         self._steps = 0
 
@@ -346,6 +364,7 @@ class FluidSolver:
             state_out.u if macro else self._dummy_u,
             p.psm_exchange,
             self._link_mask,
+            self._active,
         ]
 
     # indices of the kernel's scalar parameters that may change between steps (see _inputs)
@@ -377,6 +396,12 @@ class FluidSolver:
             nx, ny, nz = m.shape
             bounds = np.linspace(0, nz, self.threads + 1).astype(int)
             launches = []
+            if self.compact and not macro:
+                args = self._inputs(state_in, state_out, macro, psm, 0)
+                if self._n_active:
+                    launches.append(wp.launch(kernel, dim=(1, 1, self._n_active), inputs=args, device=self.device,
+                                              record_cmd=True))
+                bounds = bounds[:1]
             for a, b in zip(bounds[:-1], bounds[1:]):
                 if b > a:
                     args = self._inputs(state_in, state_out, macro, psm, int(a))
