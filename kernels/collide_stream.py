@@ -5,9 +5,13 @@ once and writes it once.
 Storage holds the deviation from the rest equilibrium, ``g_q = f_q - w_q`` (as FluidX3D
 publishes), in the storage dtype; arithmetic runs in the compute dtype (fp64 for fp64
 storage, fp32 otherwise).  Layout is structure of arrays ``f[q, cell]`` with
-``cell = (z * ny + y) * nx + x``; threads are launched as ``(nz_slab, ny, nx)`` so that
-neighbouring threads touch neighbouring x (coalesced on a GPU), and ``z0`` offsets a
-slab so that the CPU can launch slabs from a thread pool.
+``cell = (z * ny + y) * nx + x``; the launch is one-dimensional, thread t taking cell
+``cell0 + t`` (neighbouring threads touch neighbouring x: coalesced on a GPU; ``cell0``
+offsets a slab so that the CPU can launch slabs from a thread pool) or, with ``compact``, the
+t-th cell of a list of the fluid cells.  The kernel splits the cell index into (x, y, z) with
+float reciprocals (:func:`div_small`): a 3-D launch would have Warp divide the thread index
+by the launch dimensions with integer divisions, about a tenth of the fp16 kernel's
+instructions, which bound it (docs/performance.md entry 14).
 
 A kernel is specialised at build time (``wp.static``) on a :class:`StepConfig`: the
 branches a scene does not need (solid flags, pressure faces, forcing, PSM, macroscopic
@@ -28,6 +32,7 @@ Boundaries
 from dataclasses import dataclass
 from functools import lru_cache
 
+import numpy as np
 import warp as wp
 
 from .lattice import E, OPP, Q, W, vec19
@@ -35,6 +40,12 @@ from .voxelize import wrap_index, wrap_min_image
 
 PSM_SLOTS = 4  # particles that may share one partially saturated cell
 
+# odd multipliers that give each population its own dither from one 32-bit hash per cell: drawn
+# at random (fixed), so no two are in a small-integer ratio (multiples of one constant would make
+# the dithers of a cell correlate, e.g. 1/3 for factors 1 and 3, and triple the fp16 noise); as
+# signed int32, which Warp's codegen takes without an overflowing literal
+_DITHER_MULT = [int(m) - (1 << 32) if m >= (1 << 31) else int(m)
+                for m in (np.random.default_rng(20261215).integers(0, 1 << 31, size=Q, dtype=np.int64) * 2 + 1)]
 _DTYPES = {"fp16": wp.float16, "fp32": wp.float32, "fp64": wp.float64}
 
 
@@ -69,6 +80,16 @@ def claim_slot(psm_particle: wp.array2d(dtype=wp.int32), entry: int, p: int) -> 
     if free >= 0:
         psm_particle[entry, free] = p
     return free
+
+
+@wp.func
+def div_small(t: int, n: int, inv_n: float) -> int:
+    """t // n for 0 <= t < 2^31, n > 0 and a quotient below 2^22, with inv_n = float32(1 / n): the
+    float estimate is off by at most one (relative error ~2^-23), and one correction each way
+    makes it exact — six instructions instead of an integer division by a runtime value."""
+    q = int(float(t) * inv_n)
+    r = t - q * n
+    return q - wp.where(r < 0, 1, 0) + wp.where(r >= n, 1, 0)
 
 
 @dataclass(frozen=True)
@@ -233,7 +254,7 @@ def make_step_kernel(cfg: StepConfig):
         nx: int,
         ny: int,
         nz: int,
-        z0: int,
+        cell0: int,
         omega_plus: C,
         omega_minus: C,
         tau: C,
@@ -248,17 +269,20 @@ def make_step_kernel(cfg: StepConfig):
         psm_exchange: wp.array2d(dtype=wp.vec3),
         link_mask: wp.array(dtype=wp.uint32),
         active: wp.array(dtype=wp.int32),
+        inv_nx: float,
+        inv_nxy: float,
     ):
-        tz, y, x = wp.tid()
-        z = tz + z0
+        t = wp.tid()
+        cell = t + cell0
         if wp.static(COMPACT):
-            # launched (1, 1, fluid cells): thread x takes the x-th fluid cell (ascending, so a
-            # warp's loads stay coalesced) and no thread lands inside a grain
-            c = active[x]
-            x = c % nx
-            y = (c // nx) % ny
-            z = c // (nx * ny)
-        cell = (z * ny + y) * nx + x
+            # thread t takes the t-th fluid cell (ascending, so a warp's loads stay coalesced)
+            # and no thread lands inside a grain
+            cell = active[t]
+        nxy = nx * ny
+        z = div_small(cell, nxy, inv_nxy)
+        rem = cell - z * nxy
+        y = div_small(rem, nx, inv_nx)
+        x = rem - y * nx
         fl = wp.uint8(0)
         lm = wp.uint32(0)
         if wp.static(COMPACT):
@@ -728,23 +752,19 @@ def make_step_kernel(cfg: StepConfig):
         if wp.static(DITHER):
             # stochastic rounding: a uniform dither of one fp16 ulp before round-to-nearest makes
             # the stored value unbiased, so slow modes whose change per step is below an ulp do not
-            # stagnate (plain rounding freezes a Poiseuille profile ~4 % off at tau = 0.8).  The ulp
-            # comes from the fp32 exponent bits (fp16 keeps 10 of fp32's 23 mantissa bits; below
-            # 2^-14 the subnormal spacing 2^-24), and each 32-bit random number dithers two
-            # populations with 16 bits each, symmetric about 0 (log2/pow/one draw per population: 25.6
-            # G cell updates/s on an H100 at 256³; this: 29.0, docs/performance.md)
-            rng = wp.rand_init(seed[1], cell)
-            bits = int(0)
+            # stagnate (plain rounding freezes a Poiseuille profile ~4 % off at tau = 0.8).  The fp16
+            # ulp at v is 2^-10 of the power of two below |v| (the fp32 exponent bits, masked), and
+            # 2^-24 below 2^-14 (subnormals).  One hashed 32-bit number per cell; population q takes
+            # the top 23 bits of it times an odd constant (a bijection, so each dither is uniform)
+            # as the mantissa of a float in [1, 2).  Eight operations per population (docs/
+            # performance.md entries 7 and 14: fp16 storage is bound by instruction issue, not bytes)
+            h = wp.uint32(wp.randi(wp.rand_init(seed[1], cell)))
             for q in range(Q):
                 v = float(out[q])
-                ue = wp.max(((wp.cast(v, wp.int32) >> 23) & 255) - 10, 103)
-                ulp = wp.cast(ue << 23, wp.float32)
-                if wp.static(q % 2 == 0):
-                    bits = wp.randi(rng)
-                else:
-                    bits = bits >> 16
-                dither = (float(bits & 65535) + 0.5) * float(1.0 / 65536.0) - 0.5
-                f_out[q, cell] = S(v + dither * ulp)
+                r = h * wp.uint32(wp.int32(wp.static(_DITHER_MULT[q])))
+                u = wp.cast((r >> wp.uint32(9)) | wp.uint32(0x3F800000), wp.float32)  # [1, 2)
+                p2 = wp.max(wp.cast(wp.cast(v, wp.int32) & 0x7F800000, wp.float32), float(wp.static(2.0**-14)))
+                f_out[q, cell] = S(v + (u * float(wp.static(2.0**-10)) - float(wp.static(1.5 * 2.0**-10))) * p2)
         else:
             for q in range(Q):
                 f_out[q, cell] = S(out[q])

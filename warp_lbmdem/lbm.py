@@ -333,7 +333,7 @@ class FluidSolver:
         self._seed.assign(wp.array(np.array([self._steps, _step_seed(self._steps)], dtype=np.int32),
                                    dtype=wp.int32, device="cpu"))
 
-    def _inputs(self, state_in, state_out, macro, psm, z0):
+    def _inputs(self, state_in, state_out, macro, psm, cell0):
         m = self.model
         C = m.compute_dtype
         nx, ny, nz = m.shape
@@ -350,7 +350,7 @@ class FluidSolver:
             nx,
             ny,
             nz,
-            z0,
+            cell0,
             C(m.omega_plus),
             C(m.omega_minus),
             C(m.tau),
@@ -365,6 +365,8 @@ class FluidSolver:
             p.psm_exchange,
             self._link_mask,
             self._active,
+            float(np.float32(1.0 / nx)),
+            float(np.float32(1.0 / (nx * ny))),
         ]
 
     # indices of the kernel's scalar parameters that may change between steps (see _inputs)
@@ -399,13 +401,13 @@ class FluidSolver:
             if self.compact and not macro:
                 args = self._inputs(state_in, state_out, macro, psm, 0)
                 if self._n_active:
-                    launches.append(wp.launch(kernel, dim=(1, 1, self._n_active), inputs=args, device=self.device,
+                    launches.append(wp.launch(kernel, dim=self._n_active, inputs=args, device=self.device,
                                               record_cmd=True))
                 bounds = bounds[:1]
             for a, b in zip(bounds[:-1], bounds[1:]):
-                if b > a:
-                    args = self._inputs(state_in, state_out, macro, psm, int(a))
-                    launches.append(wp.launch(kernel, dim=(int(b - a), ny, nx), inputs=args, device=self.device,
+                if b > a:  # slab z in [a, b): cells a·nx·ny + t
+                    args = self._inputs(state_in, state_out, macro, psm, int(a) * nx * ny)
+                    launches.append(wp.launch(kernel, dim=int(b - a) * nx * ny, inputs=args, device=self.device,
                                               record_cmd=True))
             entry = [launches, scalars, (state_in, state_out, psm)]  # keep the arrays alive with the key
             self._recorded[key] = entry
