@@ -49,10 +49,13 @@ PY
     experiments) timeout ${EXP_S:-120} python3 scripts/gpu_experiments.py 256 2>&1 | grep '^{' | tee "$OUT/experiments.txt" ;;
     frozen_old) # the frozen bed with the kernel tree in gpu_inputs/pre_fast (an older commit's
                 # warp_lbmdem/ and kernels/), for a same-card comparison
-                ( cd gpu_inputs/pre_fast && PYTHONPATH=~/site:$PWD timeout ${FROZEN_S:-120} $L bench coupled \
-                    --bed frozen --cells-per-diameter 36 --device cuda:0 --json --packing ../default_packing.npz ) \
-                  > "$OUT/frozen_old.json" 2> "$OUT/frozen_old.err"; tail -2 "$OUT/frozen_old.err"
-                grep -o '"seconds_per_step[^,]*\|"fluid_seconds[^,]*\|"kernel_registers[^,]*' "$OUT/frozen_old.json" ;;
+                ( cd gpu_inputs/pre_fast && export PYTHONPATH=~/site:$PWD
+                  timeout 60 $L bench lbm --size 256 --steps 40 --precision fp16 --device cuda:0 --json
+                  timeout ${FROZEN_S:-120} $L bench coupled --bed frozen --cells-per-diameter 36 --device cuda:0 \
+                    --json --packing ../default_packing.npz ) > "$OUT/frozen_old.json" 2> "$OUT/frozen_old.err"
+                tail -2 "$OUT/frozen_old.err"
+                grep -o '"mlups[^,]*\|"seconds_per_step[^,]*\|"fluid_fraction[^,]*\|"kernel_registers[^,]*' \
+                  "$OUT/frozen_old.json" ;;
     all) timeout ${ALL_S:-420} $L bench all --device cuda:0 --json $PK > "$OUT/bench_all.json" 2> "$OUT/bench_all.err"
          echo "bench all rc $?"; tail -5 "$OUT/bench_all.err"
          python3 -c "import json,sys; from warp_lbmdem.bench import format_table; print(format_table(json.load(open(sys.argv[1]))))" \
