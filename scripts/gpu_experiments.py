@@ -1,6 +1,6 @@
 """GPU probes that are not product benchmarks (docs/performance.md log): the fp16 kernel with
-round-to-nearest instead of stochastic rounding (its ceiling without the dither), beside fp32 and
-the stochastic fp16 of the same run; the frozen bed at 36 cells/d launched over the whole lattice
+round-to-nearest instead of stochastic rounding (its ceiling without the dither; `perf` in the same
+call gives the stochastic row); the frozen bed at 36 cells/d launched over the whole lattice
 (FluidSolver.compact_default = False; `perf` measures the default, the fluid-cell list).
 One JSON row per variant on stdout and in $OUT/experiments.json."""
 import dataclasses, json, os, sys
@@ -12,7 +12,8 @@ from warp_lbmdem.bench import bench_coupled, bench_lbm
 size = int(sys.argv[1]) if len(sys.argv) > 1 else 256
 orig = lbm.FluidModel.step_config
 rows = []
-for prec, rounding in (("fp32", "stochastic"), ("fp16", "stochastic"), ("fp16", "nearest")):
+for prec, rounding in [(p.split(":")[0], p.split(":")[1]) for p in os.environ.get(
+        "EXP_LBM", "fp16:nearest").split()]:  # e.g. EXP_LBM="fp32:stochastic fp16:stochastic fp16:nearest"
     lbm.FluidModel.step_config = lambda self, macro=False, r=rounding: dataclasses.replace(
         orig(self, macro), fp16_rounding=r)
     row = bench_lbm(size=size, steps=40, precision=prec, device="cuda:0")
