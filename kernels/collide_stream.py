@@ -413,7 +413,7 @@ def make_step_kernel(cfg: StepConfig):
                     col = wp.where(bounce or unknown, cell, (sz * ny + sy) * nx + sx)
                 else:
                     col = (sz * ny + sy) * nx + sx
-                v = C(f_in[row, col])
+                v = C(f_in[row, wp.max(col, 0)])  # >= 0 already: lets the compiler drop the negative-index wrap
                 if wp.static(outside_bc(q)):
                     v = wp.where(unknown, C(0.0), v)
                 g[q] = v
