@@ -28,7 +28,7 @@ for stage in "$@"; do
           ( for p in fp32 fp16; do timeout 60 $L bench lbm --size 256 --steps 40 --precision $p --device cuda:0 --json; done
             timeout ${FROZEN_S:-120} $L bench coupled --bed frozen --cells-per-diameter 36 \
               --device cuda:0 --json $PK
-            timeout ${MOVING_S:-90} $L bench coupled --bed moving --cells-per-diameter 36 --device cuda:0 --json $PK
+            [ "${PERF_MOVING:-1}" = 1 ] && timeout ${MOVING_S:-90} $L bench coupled --bed moving --cells-per-diameter 36 --device cuda:0 --json $PK
             [ "${PERF_FLUIDIZATION:-1}" = 1 ] && timeout ${FLUID_S:-200} $L bench fluidization --device cuda:0 --json
           ) > "$OUT/perf.json" 2> "$OUT/perf.err"; tail -3 "$OUT/perf.err"
           python3 - "$OUT/perf.json" <<'PY' 2>&1 | tee "$OUT/perf.txt"
