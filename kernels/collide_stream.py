@@ -136,6 +136,7 @@ def make_step_kernel(cfg: StepConfig):
     V19 = vec19(C)
     V3 = wp.types.vector(length=3, dtype=C)
     V4 = wp.types.vector(length=4, dtype=C)
+    V2 = wp.types.vector(length=2, dtype=C)
     TRT = cfg.collision == "trt"
     PX, PY, PZ = (bool(p) for p in cfg.periodic)
     BCA = cfg.bc_axis
@@ -183,6 +184,12 @@ def make_step_kernel(cfg: StepConfig):
             jy += fq * C(wp.static(float(E[q][1])))
             jz += fq * C(wp.static(float(E[q][2])))
         return V4(d, jx, jy, jz)
+
+    @wp.func
+    def feq_pair(w: C, drho: C, rho: C, eu: C, usq15: C) -> V2:
+        """Stored equilibria (f_eq − w) of a pair of opposite directions, e·u = eu for the first."""
+        sym = drho + rho * (C(4.5) * eu * eu - usq15)
+        return V2(w * (sym + rho * C(3.0) * eu), w * (sym - rho * C(3.0) * eu))
 
     @wp.func
     def pick_slot(k: int, a: V3, b: V3, c: V3, d: V3) -> V3:
@@ -612,7 +619,6 @@ def make_step_kernel(cfg: StepConfig):
                 ms = V3()
                 if wp.static(not OMEGA_P):
                     out[0] = out[0] + b_total * C(wp.static(W[0])) * rho * usq15
-                geq_rest = drho
                 for q in range(1, Q):
                     if wp.static(q % 2 == 1):
                         qb = wp.static(OPP[q])
@@ -623,10 +629,9 @@ def make_step_kernel(cfg: StepConfig):
                         om_q = g[qb] - g[q]
                         om_qb = g[q] - g[qb]
                         if wp.static(not OMEGA_P):
-                            euf = ex * ux + ey * uy + ez * uz
-                            g0_eq = w * (drho - rho * usq15)
-                            om_q = om_q + w * geq_rest - (g0_eq + w * rho * (C(-3.0) * euf + C(4.5) * euf * euf))
-                            om_qb = om_qb + w * geq_rest - (g0_eq + w * rho * (C(3.0) * euf + C(4.5) * euf * euf))
+                            eq_o = feq_pair(w, drho, rho, ex * ux + ey * uy + ez * uz, usq15)
+                            om_q = om_q + w * drho - eq_o[1]
+                            om_qb = om_qb + w * drho - eq_o[0]
                         out[q] = out[q] + b_total * om_q
                         out[qb] = out[qb] + b_total * om_qb
                         d = b_total * (om_q - om_qb)
@@ -685,19 +690,14 @@ def make_step_kernel(cfg: StepConfig):
                                 ey = C(wp.static(float(E[q][1])))
                                 ez = C(wp.static(float(E[q][2])))
                                 w = C(wp.static(W[q]))
-                                eup = ex * upk[0] + ey * upk[1] + ez * upk[2]
-                                euf = ex * ux + ey * uy + ez * uz
                                 # Omega_q   = g_qb - g_q + geq_q(U_p) - geq_qb(U_f or U_p)
                                 # Omega_qb  = g_q - g_qb + geq_qb(U_p) - geq_q(U_f or U_p)
-                                gq_p = w * (drho + rho * (C(3.0) * eup + C(4.5) * eup * eup - upsq15))
-                                gqb_p = w * (drho + rho * (C(-3.0) * eup + C(4.5) * eup * eup - upsq15))
-                                gq_o = gq_p
-                                gqb_o = gqb_p
+                                eq_p = feq_pair(w, drho, rho, ex * upk[0] + ey * upk[1] + ez * upk[2], upsq15)
+                                eq_o = eq_p
                                 if wp.static(not OMEGA_P):
-                                    gq_o = w * (drho + rho * (C(3.0) * euf + C(4.5) * euf * euf - usq15))
-                                    gqb_o = w * (drho + rho * (C(-3.0) * euf + C(4.5) * euf * euf - usq15))
-                                om_q = g[qb] - g[q] + gq_p - gqb_o
-                                om_qb = g[q] - g[qb] + gqb_p - gq_o
+                                    eq_o = feq_pair(w, drho, rho, ex * ux + ey * uy + ez * uz, usq15)
+                                om_q = g[qb] - g[q] + eq_p[0] - eq_o[1]
+                                om_qb = g[q] - g[qb] + eq_p[1] - eq_o[0]
                                 out[q] = out[q] + bk * om_q
                                 out[qb] = out[qb] + bk * om_qb
                                 d = bk * (om_q - om_qb)  # momentum along e_q given to the fluid

@@ -396,19 +396,15 @@ class FluidSolver:
         if entry is None:
             kernel = self._kernels[bool(macro)]
             nx, ny, nz = m.shape
-            bounds = np.linspace(0, nz, self.threads + 1).astype(int)
-            launches = []
             if self.compact and not macro:
-                args = self._inputs(state_in, state_out, macro, psm, 0)
-                if self._n_active:
-                    launches.append(wp.launch(kernel, dim=self._n_active, inputs=args, device=self.device,
-                                              record_cmd=True))
-                bounds = bounds[:1]
-            for a, b in zip(bounds[:-1], bounds[1:]):
-                if b > a:  # slab z in [a, b): cells a·nx·ny + t
-                    args = self._inputs(state_in, state_out, macro, psm, int(a) * nx * ny)
-                    launches.append(wp.launch(kernel, dim=int(b - a) * nx * ny, inputs=args, device=self.device,
-                                              record_cmd=True))
+                # one launch over the fluid cells (thread t: the t-th of the list)
+                ranges = [(0, self._n_active)] if self._n_active else []
+            else:
+                # one launch per slab z in [a, b): cells a·nx·ny + t
+                bounds = np.linspace(0, nz, self.threads + 1).astype(int) * (nx * ny)
+                ranges = [(int(a), int(b - a)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+            launches = [wp.launch(kernel, dim=n, inputs=self._inputs(state_in, state_out, macro, psm, cell0),
+                                  device=self.device, record_cmd=True) for cell0, n in ranges]
             entry = [launches, scalars, (state_in, state_out, psm)]  # keep the arrays alive with the key
             self._recorded[key] = entry
         elif entry[1] != scalars:
