@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU session stages, run after the warp wheel is installed in ~/site (docs/performance.md, "GPU session").
 # usage: bash scripts/gpu_session.sh STAGE...
-#   info lbm graphs dem coupled frozen fluidization perf core experiments frozen_old all validate quick
+#   info lbm graphs dem coupled frozen fluidization perf core experiments probe frozen_old all validate quick
 # A packing made on the CPU (gpu_inputs/default_packing.npz, carried) spares the GPU the packing run.
 # Each stage logs under $OUT and has its own timeout, so a slow stage cannot cost the others' results.
 export PYTHONPATH=~/site:$PWD:$PYTHONPATH PYTHONUNBUFFERED=1
@@ -54,6 +54,8 @@ PY
             timeout 60 $L bench lbm --size 256 --steps 40 --precision $p --device cuda:0 --json 2>>"$OUT/core.err" \
               | tee -a "$OUT/core.json"
           done ;;
+    probe) timeout ${PROBE_S:-200} python3 scripts/gpu_frozen_probe.py ${FROZEN_CPD:-36} cuda:0 2>&1 | grep '^{' \
+             | tee "$OUT/frozen_probe.txt" ;;
     experiments) timeout ${EXP_S:-120} python3 scripts/gpu_experiments.py 256 2>&1 | grep '^{' | tee "$OUT/experiments.txt" ;;
     frozen_old) # the frozen bed with the kernel tree in gpu_inputs/pre_fast (an older commit's
                 # warp_lbmdem/ and kernels/), for a same-card comparison
