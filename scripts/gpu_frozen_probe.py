@@ -9,8 +9,8 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 wp.init()
-from kernels.collide_stream import make_step_kernel
 from warp_lbmdem.packing import Packing
+from warp_lbmdem.kernels.collide_stream import make_step_kernel
 from warp_lbmdem.scene import load_scene
 from warp_lbmdem.simulation import Simulation
 
