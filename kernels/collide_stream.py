@@ -114,6 +114,7 @@ class StepConfig:
     mask: bool = False  # read a per-cell bit mask of bounce-back links instead of 18 neighbour flags
     compact: bool = False  # with mask (no macro): launch over a list of the fluid cells, not the lattice
     fp16_rounding: str = "stochastic"  # stochastic | nearest (biased: slow modes stagnate; a speed probe)
+    flat_index: bool = False  # 19 × cells < 2^31: address populations by one 32-bit index into f's flat view
 
     @property
     def storage_dtype(self):
@@ -158,6 +159,7 @@ def make_step_kernel(cfg: StepConfig):
     EXCHANGE = cfg.exchange or not FIXED
     MASK = cfg.mask and SOLID and not MOVING
     COMPACT = cfg.compact and MASK and not cfg.macro
+    FLAT = cfg.flat_index
     PERIODIC = (PX, PY, PZ)
     # axes that end in a bounce-back wall (non periodic, not the Zou-He axis)
     WALL = tuple((not PERIODIC[a]) and a != BCA for a in range(3))
@@ -169,6 +171,18 @@ def make_step_kernel(cfg: StepConfig):
 
     def outside_wall(q: int):
         return any(WALL[a] and E[q][a] != 0 for a in range(3))
+
+    # f[q, cell] of a contiguous (Q, n) array as one 32-bit flat index q·n + cell (19 n < 2^31): the
+    # address is one multiply-add on the data pointer.  Warp's own 2-D index multiplies both
+    # indices by the array's runtime strides in 64 bits and wraps negative indices, about a
+    # fifth of the empty-box kernel's instructions (docs/performance.md entry 15).
+    @wp.func_native("return a.data[i];")
+    def load_flat(a: wp.array2d(dtype=S), i: int) -> S:
+        ...
+
+    @wp.func_native("a.data[i] = v;")
+    def store_flat(a: wp.array2d(dtype=S), i: int, v: S):
+        ...
 
     @wp.func
     def stored_moments(f: wp.array2d(dtype=S), cell: int) -> wp.types.vector(length=4, dtype=C):
@@ -286,6 +300,7 @@ def make_step_kernel(cfg: StepConfig):
             # and no thread lands inside a grain
             cell = active[t]
         nxy = nx * ny
+        n_cells = nxy * nz
         z = div_small(cell, nxy, inv_nxy)
         rem = cell - z * nxy
         y = div_small(rem, nx, inv_nx)
@@ -365,6 +380,15 @@ def make_step_kernel(cfg: StepConfig):
         else:
             zp = wp.where(zp == nz, -1, zp)
 
+        # the pulled node of direction q is cell + ox + oy + oz (per-cell offsets, wraps included; a
+        # node outside a non-periodic axis gives a garbage index that the bounce/unknown select drops)
+        ox_m = xm - x
+        ox_p = xp - x
+        oy_m = (ym - y) * nx
+        oy_p = (yp - y) * nx
+        oz_m = (zm - z) * nxy
+        oz_p = (zp - z) * nxy
+
         g = V19()
         mem = V3()
         link_p0 = int(-1)  # up to two grains whose moving walls this cell's links hit
@@ -413,14 +437,33 @@ def make_step_kernel(cfg: StepConfig):
                     else:
                         if not bounce and not unknown:
                             bounce = flags[(sz * ny + sy) * nx + sx] != wp.uint8(0)
-                row = wp.static(q)
-                col = cell
-                if wp.static(outside_bc(q) or outside_wall(q) or (SOLID and q != 0)):
-                    row = wp.where(bounce, wp.static(OPP[q]), wp.static(q))
-                    col = wp.where(bounce or unknown, cell, (sz * ny + sy) * nx + sx)
+                nbr = cell
+                if wp.static(_src(q, 0) == -1):
+                    nbr = nbr + ox_m
+                if wp.static(_src(q, 0) == 1):
+                    nbr = nbr + ox_p
+                if wp.static(_src(q, 1) == -1):
+                    nbr = nbr + oy_m
+                if wp.static(_src(q, 1) == 1):
+                    nbr = nbr + oy_p
+                if wp.static(_src(q, 2) == -1):
+                    nbr = nbr + oz_m
+                if wp.static(_src(q, 2) == 1):
+                    nbr = nbr + oz_p
+                v = C(0.0)
+                if wp.static(FLAT):
+                    # one 32-bit index per load (a 2-D index costs two 64-bit products and adds)
+                    idx = wp.static(q) * n_cells + nbr
+                    if wp.static(outside_bc(q) or outside_wall(q) or (SOLID and q != 0)):
+                        idx = wp.where(bounce or unknown, wp.static(OPP[q]) * n_cells + cell, idx)
+                    v = C(load_flat(f_in, idx))
                 else:
-                    col = (sz * ny + sy) * nx + sx
-                v = C(f_in[row, wp.max(col, 0)])  # >= 0 already: lets the compiler drop the negative-index wrap
+                    row = wp.static(q)
+                    col = nbr
+                    if wp.static(outside_bc(q) or outside_wall(q) or (SOLID and q != 0)):
+                        row = wp.where(bounce, wp.static(OPP[q]), wp.static(q))
+                        col = wp.where(bounce or unknown, cell, nbr)
+                    v = C(f_in[row, wp.max(col, 0)])
                 if wp.static(outside_bc(q)):
                     v = wp.where(unknown, C(0.0), v)
                 g[q] = v
@@ -764,10 +807,17 @@ def make_step_kernel(cfg: StepConfig):
                 r = h * wp.uint32(wp.int32(wp.static(_DITHER_MULT[q])))
                 u = wp.cast((r >> wp.uint32(9)) | wp.uint32(0x3F800000), wp.float32)  # [1, 2)
                 p2 = wp.max(wp.cast(wp.cast(v, wp.int32) & 0x7F800000, wp.float32), float(wp.static(2.0**-14)))
-                f_out[q, cell] = S(v + (u * float(wp.static(2.0**-10)) - float(wp.static(1.5 * 2.0**-10))) * p2)
+                o = S(v + (u * float(wp.static(2.0**-10)) - float(wp.static(1.5 * 2.0**-10))) * p2)
+                if wp.static(FLAT):
+                    store_flat(f_out, wp.static(q) * n_cells + cell, o)
+                else:
+                    f_out[q, cell] = o
         else:
             for q in range(Q):
-                f_out[q, cell] = S(out[q])
+                if wp.static(FLAT):
+                    store_flat(f_out, wp.static(q) * n_cells + cell, S(out[q]))
+                else:
+                    f_out[q, cell] = S(out[q])
 
     return stream_collide
 

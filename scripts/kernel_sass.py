@@ -53,6 +53,8 @@ def main():
     ap.add_argument("variants", nargs="*", help=f"any of {', '.join(VARIANTS)} (default: all)")
     ap.add_argument("--arch", type=int, default=90)
     ap.add_argument("--ptx-version", default="9.0")
+    ap.add_argument("--wide", dest="flat", action="store_false",
+                    help="2-D population indexing (lattices of 2^31 / 19 cells or more) instead of the flat view")
     a = ap.parse_args()
     bad = [v for v in a.variants if v not in VARIANTS]
     if bad:
@@ -60,7 +62,7 @@ def main():
     wp.init()
     with tempfile.TemporaryDirectory() as tmp:
         for name in a.variants or VARIANTS:
-            kernel = make_step_kernel(StepConfig(**VARIANTS[name]))
+            kernel = make_step_kernel(StepConfig(**{"flat_index": a.flat, **VARIANTS[name]}))
             d = os.path.join(tmp, name)
             ptx = str(wp.compile_aot_module(kernel.module, arch=a.arch, module_dir=d, use_ptx=True)[0])
             lines = open(ptx).read().splitlines()

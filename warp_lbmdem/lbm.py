@@ -194,6 +194,7 @@ class FluidModel:
             fixed_grains=bool(self.fixed_grains) and self.psm and not self.moving_solids,
             exchange=bool(self.psm_exchange),
             mask=self.solid is not None and not self.moving_solids,
+            flat_index=Q * self.cell_count < 2**31,  # FluidState.f is a contiguous (Q, n) array
         )
 
     def state(self, rho=1.0, u=(0.0, 0.0, 0.0)):
