@@ -59,8 +59,9 @@ PY
     experiments) timeout ${EXP_S:-120} python3 scripts/gpu_experiments.py 256 2>&1 | grep '^{' | tee "$OUT/experiments.txt" ;;
     frozen_old) # the frozen bed with the kernel tree in gpu_inputs/pre_fast (an older commit's
                 # warp_lbmdem/ and kernels/), for a same-card comparison
-                ( cd gpu_inputs/pre_fast && export PYTHONPATH=~/site:$PWD
-                  timeout 60 $L bench lbm --size 256 --steps 40 --precision fp16 --device cuda:0 --json
+                ( cd gpu_inputs/${OLD_TREE:-pre_fast} && export PYTHONPATH=~/site:$PWD
+                  for p in ${OLD_PRECISIONS:-fp16}; do
+                    timeout 60 $L bench lbm --size 256 --steps 40 --precision $p --device cuda:0 --json; done
                   timeout ${FROZEN_S:-120} $L bench coupled --bed frozen --cells-per-diameter 36 --device cuda:0 \
                     --json --packing ../default_packing.npz ) > "$OUT/frozen_old.json" 2> "$OUT/frozen_old.err"
                 tail -2 "$OUT/frozen_old.err"
