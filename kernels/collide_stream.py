@@ -48,6 +48,15 @@ _DITHER_MULT = [int(m) - (1 << 32) if m >= (1 << 31) else int(m)
                 for m in (np.random.default_rng(20261215).integers(0, 1 << 31, size=Q, dtype=np.int64) * 2 + 1)]
 _DTYPES = {"fp16": wp.float16, "fp32": wp.float32, "fp64": wp.float64}
 
+# fp16 storage holds 2^12 (f - w): the deviations of slow pores (|f - w| down to 1.5e-8) are
+# normal fp16 numbers, not subnormals (below 6.1e-5 unscaled), and |f - w| may reach 16
+FP16_SCALE_LOG2 = 12
+
+
+def storage_scale(precision: str) -> float:
+    """Stored value / (f - w) for a storage precision (host code reading or writing f uses it)."""
+    return float(2.0**FP16_SCALE_LOG2) if precision == "fp16" else 1.0
+
 
 # flags of cells covered by moving grains (StepConfig.moving_solid); 1 is a fixed bounce-back node
 COVERED = 2  # a placeholder inside a grain (moving bounce-back node for its neighbours)
@@ -154,11 +163,18 @@ def make_step_kernel(cfg: StepConfig):
     if cfg.fp16_rounding not in ("stochastic", "nearest"):
         raise ValueError(f"fp16_rounding must be 'stochastic' or 'nearest', got {cfg.fp16_rounding!r}")
     DITHER = FP16 and cfg.fp16_rounding == "stochastic"
+    SCALE = storage_scale(cfg.precision)
+    INV_SCALE = 1.0 / SCALE
     K = PSM_SLOTS
     FIXED = cfg.fixed_grains and PSM and not MOVING
     EXCHANGE = cfg.exchange or not FIXED
     MASK = cfg.mask and SOLID and not MOVING
     COMPACT = cfg.compact and MASK and not cfg.macro
+    # fp16 without partially saturated cells works on the stored (scaled) populations: the moments
+    # are unscaled once per cell and the equilibria scaled, so no population is multiplied on its
+    # way in or out.  Elsewhere (PSM, moving grains) each population is unscaled on load.
+    RAW = FP16 and not PSM
+    UNSCALE = FP16 and not RAW
     FLAT = cfg.flat_index
     PERIODIC = (PX, PY, PZ)
     # axes that end in a bounce-back wall (non periodic, not the Zou-He axis)
@@ -193,6 +209,8 @@ def make_step_kernel(cfg: StepConfig):
         jz = C(0.0)
         for q in range(Q):
             fq = C(f[q, cell])
+            if wp.static(FP16):
+                fq = fq * C(wp.static(INV_SCALE))
             d += fq
             jx += fq * C(wp.static(float(E[q][0])))
             jy += fq * C(wp.static(float(E[q][1])))
@@ -347,7 +365,7 @@ def make_step_kernel(cfg: StepConfig):
                 for q in range(Q):
                     eu0 = C(wp.static(float(E[q][0]))) * vq[0] + C(wp.static(float(E[q][1]))) * vq[1] + \
                         C(wp.static(float(E[q][2]))) * vq[2]
-                    f_out[q, cell] = S(C(wp.static(W[q])) * (d0 + r0 * (C(3.0) * eu0 + C(4.5) * eu0 * eu0 - vsq)))
+                    f_out[q, cell] = S(C(wp.static(W[q] * SCALE)) * (d0 + r0 * (C(3.0) * eu0 + C(4.5) * eu0 * eu0 - vsq)))
                 for k in range(K):
                     psm_exchange[e0, k] = wp.vec3()
                 if fl == wp.uint8(4):
@@ -464,6 +482,8 @@ def make_step_kernel(cfg: StepConfig):
                         row = wp.where(bounce, wp.static(OPP[q]), wp.static(q))
                         col = wp.where(bounce or unknown, cell, nbr)
                     v = C(f_in[row, wp.max(col, 0)])
+                if wp.static(UNSCALE):
+                    v = v * C(wp.static(INV_SCALE))
                 if wp.static(outside_bc(q)):
                     v = wp.where(unknown, C(0.0), v)
                 g[q] = v
@@ -498,7 +518,7 @@ def make_step_kernel(cfg: StepConfig):
                                                    wp.static(int(PX)), wp.static(int(PY)), wp.static(int(PZ)))
                             euw = C(wp.static(float(E[q][0])) * uw[0] + wp.static(float(E[q][1])) * uw[1] +
                                     wp.static(float(E[q][2])) * uw[2])
-                            fo = C(f_in[wp.static(OPP[q]), cell])
+                            fo = C(f_in[wp.static(OPP[q]), cell]) * C(wp.static(INV_SCALE))
                             g[q] = fo + C(wp.static(6.0 * W[q])) * euw
                             # without the ambient part 2 w e_q: it sums to zero over a grain's closed
                             # surface, but not where touching grains hide links from each other, where it
@@ -513,7 +533,7 @@ def make_step_kernel(cfg: StepConfig):
                                 link_p1 = pw
                                 link_m1 = link_m1 + dl
                     if bounce and not moving_wall:
-                        g[q] = C(f_in[wp.static(OPP[q]), cell])
+                        g[q] = C(f_in[wp.static(OPP[q]), cell]) * C(wp.static(INV_SCALE))
                         if wp.static(SOLID and PSM and q != 0):
                             # link to a node wholly inside a grain: the bounce gives the fluid
                             # 2 f e_q of momentum, which the grain must lose (momentum exchange)
@@ -521,7 +541,7 @@ def make_step_kernel(cfg: StepConfig):
                             mem = mem + V3(fb * C(wp.static(float(E[q][0]))), fb * C(wp.static(float(E[q][1]))),
                                            fb * C(wp.static(float(E[q][2]))))
                     if not bounce and not moving_wall:
-                        g[q] = C(f_in[q, src])
+                        g[q] = C(f_in[q, src]) * C(wp.static(INV_SCALE))
 
         # Zou-He faces
         if wp.static(BC_LOW != "none"):
@@ -531,7 +551,11 @@ def make_step_kernel(cfg: StepConfig):
             if wp.static(BCA == 2):
                 c = z
             if c == 0:
-                g = zou_he(g, 1, rho_low, u_low, wp.static(1 if BC_LOW == "velocity" else 0))
+                if wp.static(RAW):  # the face's cells only
+                    g = zou_he(g * C(wp.static(INV_SCALE)), 1, rho_low, u_low,
+                               wp.static(1 if BC_LOW == "velocity" else 0)) * C(wp.static(SCALE))
+                else:
+                    g = zou_he(g, 1, rho_low, u_low, wp.static(1 if BC_LOW == "velocity" else 0))
         if wp.static(BC_HIGH != "none"):
             c = x
             nmax = nx
@@ -542,7 +566,10 @@ def make_step_kernel(cfg: StepConfig):
                 c = z
                 nmax = nz
             if c == nmax - 1:
-                g = zou_he(g, -1, rho_high, u_low, 0)
+                if wp.static(RAW):
+                    g = zou_he(g * C(wp.static(INV_SCALE)), -1, rho_high, u_low, 0) * C(wp.static(SCALE))
+                else:
+                    g = zou_he(g, -1, rho_high, u_low, 0)
 
         # partially saturated cell: total weight B and its share per particle
         b_total = C(0.0)
@@ -600,7 +627,17 @@ def make_step_kernel(cfg: StepConfig):
                 jy += C(wp.static(float(E[q][1]))) * g[q]
             if wp.static(E[q][2] != 0):
                 jz += C(wp.static(float(E[q][2]))) * g[q]
+        # equilibria of the populations as stored: drho_eq + rho_eq (...) (scaled in RAW mode)
+        drho_eq = drho
+        if wp.static(RAW):
+            drho = drho * C(wp.static(INV_SCALE))
+            jx = jx * C(wp.static(INV_SCALE))
+            jy = jy * C(wp.static(INV_SCALE))
+            jz = jz * C(wp.static(INV_SCALE))
         rho = C(1.0) + drho
+        rho_eq = rho
+        if wp.static(RAW):
+            rho_eq = rho * C(wp.static(SCALE))
         fvec = V3()
         if wp.static(FORCE):
             fvec = body_force * (C(1.0) - b_total)
@@ -619,14 +656,14 @@ def make_step_kernel(cfg: StepConfig):
         om_m = omega_minus * (C(1.0) - b_total)
         if wp.static(not TRT):
             om_m = om_p
-        src_p = C(1.0) - C(0.5) * omega_plus
-        src_m = C(1.0) - C(0.5) * omega_minus
+        src_p = (C(1.0) - C(0.5) * omega_plus) * C(wp.static(SCALE if RAW else 1.0))
+        src_m = (C(1.0) - C(0.5) * omega_minus) * C(wp.static(SCALE if RAW else 1.0))
         if wp.static(not TRT):
             src_m = src_p
 
         out = V19()
         # rest population
-        geq0 = C(wp.static(W[0])) * (drho - rho * usq15)
+        geq0 = C(wp.static(W[0])) * (drho_eq - rho_eq * usq15)
         out[0] = g[0] - om_p * (g[0] - geq0)
         if wp.static(FORCE):
             out[0] = out[0] + src_p * C(wp.static(W[0])) * (C(-3.0) * uf)
@@ -639,8 +676,8 @@ def make_step_kernel(cfg: StepConfig):
                 ez = C(wp.static(float(E[q][2])))
                 w = C(wp.static(W[q]))
                 eu = ex * ux + ey * uy + ez * uz
-                geq_s = w * (drho + rho * (C(4.5) * eu * eu - usq15))
-                geq_a = w * rho * C(3.0) * eu
+                geq_s = w * (drho_eq + rho_eq * (C(4.5) * eu * eu - usq15))
+                geq_a = w * rho_eq * C(3.0) * eu
                 gp = C(0.5) * (g[q] + g[qb])
                 gm = C(0.5) * (g[q] - g[qb])
                 dp = om_p * (gp - geq_s)
@@ -793,31 +830,33 @@ def make_step_kernel(cfg: StepConfig):
                         psm_exchange[entry, k] = wp.vec3(float(xch[0]), float(xch[1]), float(xch[2]))
 
         if wp.static(DITHER):
-            # stochastic rounding: a uniform dither of one fp16 ulp before round-to-nearest makes
-            # the stored value unbiased, so slow modes whose change per step is below an ulp do not
-            # stagnate (plain rounding freezes a Poiseuille profile ~4 % off at tau = 0.8).  The fp16
-            # ulp at v is 2^-10 of the power of two below |v| (the fp32 exponent bits, masked), and
-            # 2^-24 below 2^-14 (subnormals).  One hashed 32-bit number per cell; population q takes
-            # the top 23 bits of it times an odd constant (a bijection, so each dither is uniform)
-            # as the mantissa of a float in [1, 2).  Eight operations per population (docs/
-            # performance.md entries 7 and 14: fp16 storage is bound by instruction issue, not bytes)
+            # stochastic rounding: round-to-nearest of the stored value would freeze slow modes whose
+            # change per step is below an fp16 ulp (a Poiseuille profile stays ~4 % off at tau = 0.8).
+            # A uniform integer in [0, 2^13) added to the fp32 bits, then the 13 bits below fp16's
+            # mantissa cleared, rounds |v| up with probability (its distance to the fp16 below) / ulp:
+            # unbiased, exact for normal fp16 values (with the 2^12 scale, all |f - w| > 1.5e-8).  One
+            # hashed 32-bit number per cell; population q takes the top 13 bits of it times an odd
+            # constant (a bijection, so each is uniform).  Four operations per population
+            # (docs/performance.md entries 7, 14 and 15: fp16 storage is bound by instruction issue)
             h = wp.uint32(wp.randi(wp.rand_init(seed[1], cell)))
             for q in range(Q):
                 v = float(out[q])
+                if wp.static(not RAW):
+                    v = v * float(wp.static(SCALE))
                 r = h * wp.uint32(wp.int32(wp.static(_DITHER_MULT[q])))
-                u = wp.cast((r >> wp.uint32(9)) | wp.uint32(0x3F800000), wp.float32)  # [1, 2)
-                p2 = wp.max(wp.cast(wp.cast(v, wp.int32) & 0x7F800000, wp.float32), float(wp.static(2.0**-14)))
-                o = S(v + (u * float(wp.static(2.0**-10)) - float(wp.static(1.5 * 2.0**-10))) * p2)
+                b = (wp.cast(v, wp.int32) + wp.int32(r >> wp.uint32(19))) & wp.int32(-8192)
+                o = S(wp.cast(b, wp.float32))
                 if wp.static(FLAT):
                     store_flat(f_out, wp.static(q) * n_cells + cell, o)
                 else:
                     f_out[q, cell] = o
         else:
             for q in range(Q):
+                o = S(out[q] * C(wp.static(SCALE if (FP16 and not RAW) else 1.0)))
                 if wp.static(FLAT):
-                    store_flat(f_out, wp.static(q) * n_cells + cell, S(out[q]))
+                    store_flat(f_out, wp.static(q) * n_cells + cell, o)
                 else:
-                    f_out[q, cell] = S(out[q])
+                    f_out[q, cell] = o
 
     return stream_collide
 

@@ -32,9 +32,10 @@ def total_mass_momentum(
     f: wp.array2d(dtype=Any),
     flags: wp.array(dtype=wp.uint8),
     use_flags: int,
+    inv_scale: wp.float64,
     out: wp.array(dtype=wp.float64),
 ):
-    """out += (Σ ρ, Σ ρu) over fluid cells, in float64 (populations stored as f - w)."""
+    """out += (Σ ρ, Σ ρu) over fluid cells, in float64 (populations stored as (f - w) × scale)."""
     i = wp.tid()
     if use_flags != 0:
         # fluid cells: flag 0, and 4 (covered by a moving grain since the last step: its fluid
@@ -51,7 +52,7 @@ def total_mass_momentum(
     jy = wp.float64(0.0)
     jz = wp.float64(0.0)
     for q in range(Q):
-        g = wp.float64(f[q, i])
+        g = wp.float64(f[q, i]) * inv_scale
         m += g + wp.float64(wp.static(W[q]))
         jx += g * wp.float64(wp.static(float(EX[q])))
         jy += g * wp.float64(wp.static(float(EY[q])))

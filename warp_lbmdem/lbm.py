@@ -23,7 +23,7 @@ import warp as wp
 
 from .errors import SceneError, StabilityError
 from .kernels import collide_stream, reduce
-from .kernels.collide_stream import PSM_SLOTS, StepConfig, build_link_mask, make_step_kernel
+from .kernels.collide_stream import PSM_SLOTS, StepConfig, build_link_mask, make_step_kernel, storage_scale
 from .kernels.lattice import CS2, E, Q, W
 from .units import check_tau, omega_minus_from_lambda
 
@@ -164,6 +164,11 @@ class FluidModel:
         return omega_minus_from_lambda(self.tau, self.magic_lambda)
 
     @property
+    def storage_scale(self) -> float:
+        """Stored population / (f - w): 2^12 for fp16 (kernels.collide_stream.FP16_SCALE_LOG2), else 1."""
+        return storage_scale(self.precision)
+
+    @property
     def storage_dtype(self):
         return {"fp16": wp.float16, "fp32": wp.float32, "fp64": wp.float64}[self.precision]
 
@@ -204,7 +209,7 @@ class FluidModel:
         u_a = np.broadcast_to(np.asarray(u, dtype=np.float64), (nz, ny, nx, 3))
         g = equilibrium(rho_a, u_a) - _W.reshape(Q, 1, 1, 1)
         st = FluidState(self)
-        st.f.assign(wp.array(g.reshape(Q, -1).astype(_NP[self.precision]),
+        st.f.assign(wp.array((g.reshape(Q, -1) * self.storage_scale).astype(_NP[self.precision]),
                              dtype=self.storage_dtype, device=self.device))
         st.rho.assign(wp.array(rho_a.reshape(-1), dtype=self.compute_dtype, device=self.device))
         st.u.assign(wp.array(u_a.reshape(-1, 3), dtype=st.u.dtype, device=self.device))
@@ -238,7 +243,8 @@ class FluidState:
     def f_numpy(self):
         """Full populations f (not shifted), float64, shape (19, nz, ny, nx)."""
         nx, ny, nz = self.model.shape
-        return self.f.numpy().astype(np.float64).reshape(Q, nz, ny, nx) + _W.reshape(Q, 1, 1, 1)
+        g = self.f.numpy().astype(np.float64) / self.model.storage_scale
+        return g.reshape(Q, nz, ny, nx) + _W.reshape(Q, 1, 1, 1)
 
     def copy_from(self, other):
         wp.copy(self.f, other.f)
@@ -478,7 +484,7 @@ class FluidSolver:
         use = 0
         if m.solid is not None or m.moving_solids:
             use = 2 if (placeholders and m.moving_solids) else 1
-        wp.launch(reduce.total_mass_momentum, dim=m.cell_count, inputs=[state.f, m.flags, use, self._totals],
+        wp.launch(reduce.total_mass_momentum, dim=m.cell_count, inputs=[state.f, m.flags, use, wp.float64(1.0 / m.storage_scale), self._totals],
                   device=self.device)
         t = self._totals.numpy()
         return float(t[0]), t[1:4].copy()
