@@ -168,6 +168,9 @@ def make_step_kernel(cfg: StepConfig):
     K = PSM_SLOTS
     FIXED = cfg.fixed_grains and PSM and not MOVING
     EXCHANGE = cfg.exchange or not FIXED
+    # grains at rest with no forces read (a frozen bed): a cell needs only its total ε, one float of
+    # a per-cell field, instead of its entry's four grain slots (eight loads behind a dependent one)
+    CELL_EPS = FIXED and not EXCHANGE
     MASK = cfg.mask and SOLID and not MOVING
     COMPACT = cfg.compact and MASK and not cfg.macro
     # fp16 without partially saturated cells works on the stored (scaled) populations: the moments
@@ -310,6 +313,7 @@ def make_step_kernel(cfg: StepConfig):
         active: wp.array(dtype=wp.int32),
         inv_nx: float,
         inv_nxy: float,
+        cell_eps: wp.array(dtype=wp.float32),
     ):
         t = wp.tid()
         cell = t + cell0
@@ -579,7 +583,16 @@ def make_step_kernel(cfg: StepConfig):
         up_slot1 = V3()
         up_slot2 = V3()
         up_slot3 = V3()
-        if wp.static(PSM):
+        if wp.static(CELL_EPS):
+            eps_total = wp.min(C(cell_eps[cell]), C(1.0))
+            if eps_total > C(0.0):
+                entry = 0  # marks a partially saturated cell (no slot is read or written)
+                if wp.static(NT):
+                    tm = tau - C(0.5)
+                    b_total = eps_total * tm / ((C(1.0) - eps_total) + tm)
+                else:
+                    b_total = eps_total
+        if wp.static(PSM and not CELL_EPS):
             entry = psm_index[cell]
             if entry >= 0:
                 eps_total = C(0.0)

@@ -327,17 +327,18 @@ def test_partially_saturated_list_overflow_is_an_error():
         psm.update(wp.array([[8.0, 8.0, 8.0]], dtype=wp.vec3, device=d), z, z, wp.array([3.0], dtype=float, device=d))
 
 
-@pytest.mark.parametrize("exchange", [True, False])
-def test_fluid_cell_list_launch_matches_the_lattice_launch(exchange):
+def test_fluid_cell_list_launch_matches_the_lattice_launch():
     """FluidSolver(compact=True) launches over the fluid cells only (the CUDA default for fixed
     solids); its populations and exchange equal the whole-lattice launch's bit for bit, here with
     partially saturated cells of two grains at rest, fully covered bounce-back cells and
-    pressure faces on a non-periodic axis."""
+    pressure faces on a non-periodic axis.  Without the exchange (a frozen bed) the kernel reads
+    each cell's total ε from a per-cell field instead of the grain slots: the populations are the
+    same bit for bit."""
     from warp_lbmdem.coupling import PsmLattice
     from warp_lbmdem.flows import FULLY_COVERED
     from warp_lbmdem.lbm import FluidModel, FluidSolver
 
-    def run(compact):
+    def run(compact, exchange):
         model = FluidModel(shape=(14, 12, 16), tau=0.7, psm=True, fixed_grains=True, psm_exchange=exchange,
                            periodic=(True, True, False), bc_axis=2, bc_low="pressure", bc_high="pressure",
                            rho_low=1.002, rho_high=0.998, device="cpu")
@@ -353,10 +354,15 @@ def test_fluid_cell_list_launch_matches_the_lattice_launch(exchange):
             a, b = b, a
         return solver, a.f.numpy().copy(), psm.arrays.psm_exchange.numpy().copy(), model.solid.sum()
 
-    s0, f0, x0, n_solid = run(False)
-    s1, f1, x1, _ = run(True)
+    s0, f0, x0, n_solid = run(False, True)
+    s1, f1, x1, _ = run(True, True)
     assert not s0.compact and s1.compact and n_solid > 0
     assert s1._n_active == f0.shape[1] - n_solid
     np.testing.assert_array_equal(f1, f0)
     np.testing.assert_array_equal(x1, x0)
     assert np.abs(f0).max() > 1e-4  # the flow is not at rest
+    assert np.abs(x0).max() > 0.0
+    for compact in (False, True):
+        _, f2, x2, _ = run(compact, False)
+        np.testing.assert_array_equal(f2, f0)
+        assert not x2.any()  # no exchange written

@@ -58,6 +58,8 @@ class PsmLattice:
         self.capacity = int(capacity)
         d = self.device
         self.arrays = PsmCoupling(d, model.cell_count, self.capacity, self.n)
+        if model.fixed_grains:  # the step of grains at rest may read ε per cell (StepConfig.fixed_grains)
+            self.arrays.cell_eps = wp.zeros(model.cell_count, dtype=wp.float32, device=d)
         self.radius_lu = wp.zeros(max(self.n, 1), dtype=float, device=d)
         self.cell_count = wp.zeros(model.cell_count, dtype=wp.int32, device=d)
         self.entry_fill = wp.zeros(self.capacity, dtype=wp.int32, device=d)
@@ -112,6 +114,9 @@ class PsmLattice:
                               nx, ny, nz, px, py, pz], outputs=[self.model.flags], device=d)
             wp.launch(vk.release_stale_flags, dim=self.model.cell_count, inputs=[a.psm_index],
                       outputs=[self.model.flags], device=d)
+        if self.model.fixed_grains:
+            wp.launch(vk.cell_solid_fraction, dim=self.model.cell_count,
+                      inputs=[a.psm_index, a.psm_particle, a.psm_eps], outputs=[a.cell_eps], device=d)
         if wp.get_device(d).is_capturing:
             wp.launch(_count_event, dim=1, inputs=[self._device_voxelisations], device=d)
         else:

@@ -270,6 +270,8 @@ class PsmCoupling:
         self.particle_pos = wp.zeros(max(n_particles, 1), dtype=wp.vec3, device=device)
         self.particle_vel = wp.zeros(max(n_particles, 1), dtype=wp.vec3, device=device)
         self.particle_omega = wp.zeros(max(n_particles, 1), dtype=wp.vec3, device=device)
+        # total ε per cell, for grains at rest (FluidModel.fixed_grains); filled by the coupling
+        self.cell_eps = wp.zeros(1, dtype=wp.float32, device=device)
 
 
 class FluidSolver:
@@ -374,6 +376,7 @@ class FluidSolver:
             self._active,
             float(np.float32(1.0 / nx)),
             float(np.float32(1.0 / (nx * ny))),
+            p.cell_eps,
         ]
 
     # indices of the kernel's scalar parameters that may change between steps (see _inputs)
