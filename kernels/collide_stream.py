@@ -123,6 +123,7 @@ class StepConfig:
     mask: bool = False  # read a per-cell bit mask of bounce-back links instead of 18 neighbour flags
     compact: bool = False  # with mask (no macro): launch over a list of the fluid cells, not the lattice
     fp16_rounding: str = "stochastic"  # stochastic | nearest (biased: slow modes stagnate; a speed probe)
+    solid_write: bool = False  # a probe: cells inside grains write zero populations (whole-lattice launch)
     flat_index: bool = False  # 19 × cells < 2^31: address populations by one 32-bit index into f's flat view
 
     @property
@@ -179,6 +180,7 @@ def make_step_kernel(cfg: StepConfig):
     RAW = FP16 and not PSM
     UNSCALE = FP16 and not RAW
     FLAT = cfg.flat_index
+    SOLID_WRITE = cfg.solid_write and MASK and not COMPACT
     PERIODIC = (PX, PY, PZ)
     # axes that end in a bounce-back wall (non periodic, not the Zou-He axis)
     WALL = tuple((not PERIODIC[a]) and a != BCA for a in range(3))
@@ -338,6 +340,11 @@ def make_step_kernel(cfg: StepConfig):
                 if wp.static(MACRO):
                     rho_out[cell] = C(1.0)
                     u_out[cell] = V3()
+                if wp.static(SOLID_WRITE):
+                    # probe (scripts/gpu_frozen_probe.py): full 32-byte sectors of writes around grains
+                    for q in range(Q):
+                        if wp.static(FLAT):
+                            store_flat(f_out, wp.static(q) * n_cells + cell, S(0.0))
                 return
         if wp.static(SOLID and not MASK):
             fl = flags[cell]

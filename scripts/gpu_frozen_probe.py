@@ -61,7 +61,8 @@ no_entries = wp.full(cells, -1, dtype=wp.int32, device=dev)
 active = solver._active if solver.compact else wp.array(
     np.flatnonzero((lm.numpy() & 1) == 0).astype(np.int32), dtype=wp.int32, device=dev)
 n_act = int(active.shape[0])
-IDX_PSM_INDEX, IDX_MASK, IDX_ACTIVE = 2, 24, 25
+IDX_PSM_INDEX, IDX_MASK, IDX_ACTIVE, IDX_CELL_EPS = 2, 24, 25, 28
+no_eps = wp.zeros(cells, dtype=wp.float32, device=dev)
 empty = dataclasses.replace(base, periodic=(True, True, True), bc_axis=-1, bc_low="none", bc_high="none",
                             solid=False, psm=False, fixed_grains=False, mask=False)
 nopsm = dataclasses.replace(base, psm=False, fixed_grains=False)
@@ -69,8 +70,10 @@ periodic = dict(periodic=(True, True, True), bc_axis=-1, bc_low="none", bc_high=
 variants = [
     ("production (fluid-cell list)", dataclasses.replace(base, compact=True), n_act, {IDX_ACTIVE: active}),
     ("whole lattice", base, cells, {}),
+    ("whole lattice, cells inside grains write zeros (full sectors)", dataclasses.replace(base, solid_write=True),
+     cells, {}),
     ("list, no PSM cells in the table", dataclasses.replace(base, compact=True), n_act,
-     {IDX_ACTIVE: active, IDX_PSM_INDEX: no_entries}),
+     {IDX_ACTIVE: active, IDX_PSM_INDEX: no_entries, IDX_CELL_EPS: no_eps}),
     ("list, PSM compiled out (bounce-back bed)", dataclasses.replace(nopsm, compact=True), n_act,
      {IDX_ACTIVE: active}),
     ("list, PSM out, periodic z (no pressure faces)", dataclasses.replace(nopsm, compact=True, **periodic), n_act,
