@@ -1,7 +1,7 @@
 """GPU probes that are not product benchmarks (docs/performance.md log): the fp16 kernel with
 round-to-nearest instead of stochastic rounding (its ceiling without the dither; `perf` in the same
-call gives the stochastic row); the frozen bed at 36 cells/d launched over the whole lattice
-(FluidSolver.compact_default = False; `perf` measures the default, the fluid-cell list).
+call gives the stochastic row); the frozen bed at 36 cells/d launched over the list of its fluid
+cells (FluidSolver.compact_default = True; `perf` measures the default, the whole lattice).
 One JSON row per variant on stdout and in $OUT/experiments.json."""
 import dataclasses, json, os, sys
 import warp as wp
@@ -23,10 +23,10 @@ for prec, rounding in [(p.split(":")[0], p.split(":")[1]) for p in os.environ.ge
                                               "kernel_registers", "copy_bandwidth_gb_s")}), flush=True)
 lbm.FluidModel.step_config = orig
 pk = "gpu_inputs/default_packing.npz"
-lbm.FluidSolver.compact_default = False
+lbm.FluidSolver.compact_default = True
 row = bench_coupled(cells_per_diameter=36, device="cuda:0", packing=pk if os.path.exists(pk) else None,
                     bed="frozen")[0]
-row["compact"] = False
+row["compact"] = True
 rows.append(row)
 print(json.dumps({k: row.get(k) for k in ("benchmark", "compact", "seconds_per_step", "fluid_fraction_of_empty_box",
                                           "empty_box_mlups", "kernel_registers")}), flush=True)

@@ -68,8 +68,8 @@ empty = dataclasses.replace(base, periodic=(True, True, True), bc_axis=-1, bc_lo
 nopsm = dataclasses.replace(base, psm=False, fixed_grains=False)
 periodic = dict(periodic=(True, True, True), bc_axis=-1, bc_low="none", bc_high="none")
 variants = [
-    ("production (fluid-cell list)", dataclasses.replace(base, compact=True), n_act, {IDX_ACTIVE: active}),
-    ("whole lattice", base, cells, {}),
+    ("fluid-cell list", dataclasses.replace(base, compact=True), n_act, {IDX_ACTIVE: active}),
+    ("whole lattice (the default)", base, cells, {}),
     ("whole lattice, cells inside grains write zeros (full sectors)", dataclasses.replace(base, solid_write=True),
      cells, {}),
     ("list, no PSM cells in the table", dataclasses.replace(base, compact=True), n_act,

@@ -284,7 +284,9 @@ class FluidSolver:
         the CPU (whose slab threads skip solid cells cheaply).
     """
 
-    compact_default = True  # docs/performance.md, log entry 13
+    # off: on an H200 the frozen default bed at 36 cells/d stepped in 0.840 ms over the list and in
+    # 0.807 ms over the lattice (docs/performance.md, log entry 13)
+    compact_default = False
 
     def __init__(self, model: FluidModel, threads=None, compact=None):
         self.model = model

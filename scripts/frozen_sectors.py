@@ -1,0 +1,58 @@
+"""DRAM sectors the frozen bed's step touches, counted on the CPU from the real lattice (docs/
+performance.md entry 18): every population of a fluid cell is read once and written once per step;
+the memory system moves whole 32-byte sectors, so a run of fluid cells along x that does not fill
+its sectors drags the solid cells' bytes beside it along.  Counts, per step and storage precision:
+  useful  19 × fluid cells × bytes per population, read and written;
+  L2 ideal: distinct sectors holding fluid cells' populations (an L2 that keeps every sector a
+  warp shares with its neighbour until that neighbour has read it);
+  per warp: the sectors each warp's 19 loads and 19 stores touch, summed (no reuse between warps),
+  for the launch over the fluid-cell list (32 consecutive fluid cells a warp).
+usage: python scripts/frozen_sectors.py [cells_per_diameter]"""
+import os, sys, time
+import numpy as np
+import warp as wp
+
+wp.config.log_level = wp.LOG_WARNING
+from warp_lbmdem.kernels.lattice import E, OPP, Q
+from warp_lbmdem.packing import Packing
+from warp_lbmdem.scene import load_scene
+from warp_lbmdem.simulation import Simulation
+
+cpd = int(sys.argv[1]) if len(sys.argv) > 1 else 36
+pk = "gpu_inputs/default_packing.npz"
+t0 = time.time()
+sim = Simulation(load_scene("default", overrides=[f"domain.cells_per_diameter={cpd}"]), device="cpu",
+                 packing=Packing.load(pk) if os.path.exists(pk) else None)
+m = sim.fluid_model
+nx, ny, nz = m.shape
+n = nx * ny * nz
+solid = np.asarray(m.solid, dtype=bool).reshape(-1)
+fluid = np.flatnonzero(~solid)
+per = {"fp32": 4, "fp16": 2}
+print(f"lattice {m.shape}, {n} cells, {len(fluid)} fluid ({len(fluid) / n:.3f}); built in {time.time() - t0:.0f} s")
+z, rem = np.divmod(fluid, nx * ny)
+y, x = np.divmod(rem, nx)
+per_q_src = []
+for q in range(Q):
+    ex, ey, ez = E[q]
+    sx, sy, sz = (x - ex) % nx, (y - ey) % ny, z - ez  # periodic x, y; z ends in the pressure faces
+    inside = (sz >= 0) & (sz < nz)
+    src = (np.clip(sz, 0, nz - 1) * ny + sy) * nx + sx
+    bounce = inside & solid[src]
+    # the pulled address: the neighbour's population q, or this cell's opposite one (bounce)
+    row = np.where(bounce, OPP[q], q)
+    col = np.where(bounce | ~inside, fluid, src)
+    per_q_src.append((row, col))
+for prec, b in per.items():
+    cells_per_sector = 32 // b
+    useful = 2 * Q * len(fluid) * b
+    ideal = 2 * Q * len(np.unique(fluid // cells_per_sector)) * 32
+    warp = np.arange(len(fluid)) // 32
+    loads = 0
+    for row, col in per_q_src:
+        key = (warp.astype(np.int64) * 2 * Q + row) * (n // cells_per_sector + 1) + col // cells_per_sector
+        loads += len(np.unique(key))
+    stores = Q * len(np.unique(warp.astype(np.int64) * (n // cells_per_sector + 1) + fluid // cells_per_sector))
+    per_warp = (loads + stores) * 32
+    print(f"{prec}: useful {useful / 1e9:.3f} GB, L2-ideal sectors {ideal / 1e9:.3f} GB ({ideal / useful:.2f}x), "
+          f"per-warp sectors {per_warp / 1e9:.3f} GB ({per_warp / useful:.2f}x) per step")
