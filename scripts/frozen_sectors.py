@@ -6,7 +6,8 @@ its sectors drags the solid cells' bytes beside it along.  Counts, per step and 
   L2 ideal: distinct sectors holding fluid cells' populations (an L2 that keeps every sector a
   warp shares with its neighbour until that neighbour has read it);
   per warp: the sectors each warp's 19 loads and 19 stores touch, summed (no reuse between warps),
-  for the launch over the fluid-cell list (32 consecutive fluid cells a warp).
+  for the launch over the fluid-cell list (32 consecutive fluid cells a warp) and over the lattice
+  (32 consecutive cells a warp, the solid ones idle).
 usage: python scripts/frozen_sectors.py [cells_per_diameter]"""
 import os, sys, time
 import numpy as np
@@ -47,12 +48,13 @@ for prec, b in per.items():
     cells_per_sector = 32 // b
     useful = 2 * Q * len(fluid) * b
     ideal = 2 * Q * len(np.unique(fluid // cells_per_sector)) * 32
-    warp = np.arange(len(fluid)) // 32
-    loads = 0
-    for row, col in per_q_src:
-        key = (warp.astype(np.int64) * 2 * Q + row) * (n // cells_per_sector + 1) + col // cells_per_sector
-        loads += len(np.unique(key))
-    stores = Q * len(np.unique(warp.astype(np.int64) * (n // cells_per_sector + 1) + fluid // cells_per_sector))
-    per_warp = (loads + stores) * 32
-    print(f"{prec}: useful {useful / 1e9:.3f} GB, L2-ideal sectors {ideal / 1e9:.3f} GB ({ideal / useful:.2f}x), "
-          f"per-warp sectors {per_warp / 1e9:.3f} GB ({per_warp / useful:.2f}x) per step")
+    line = f"{prec}: useful {useful / 1e9:.3f} GB, L2-ideal sectors {ideal / 1e9:.3f} GB ({ideal / useful:.2f}x)"
+    for launch, warp in (("list", np.arange(len(fluid)) // 32), ("lattice", fluid // 32)):
+        loads = 0
+        for row, col in per_q_src:
+            key = (warp.astype(np.int64) * 2 * Q + row) * (n // cells_per_sector + 1) + col // cells_per_sector
+            loads += len(np.unique(key))
+        stores = Q * len(np.unique(warp.astype(np.int64) * (n // cells_per_sector + 1) + fluid // cells_per_sector))
+        per_warp = (loads + stores) * 32
+        line += f", per-warp sectors ({launch} launch) {per_warp / 1e9:.3f} GB ({per_warp / useful:.2f}x)"
+    print(line + " per step")
