@@ -100,6 +100,34 @@ def test_slab_launch_bit_identical(precision):
     assert np.array_equal(results[0], results[2])
 
 
+@pytest.mark.parametrize("precision", ["fp32", "fp16"])
+def test_flat_index_matches_the_2d_index(monkeypatch, precision):
+    """Lattices of 2^31 / 19 cells or more address populations through Warp's 2-D index
+    (StepConfig.flat_index off); on a small lattice both paths give the same populations bit for
+    bit, here with solids, a body force and pressure faces."""
+    n = 10
+    solid = flows.sphere_mask(n, 3.0)
+
+    def run():
+        m = FluidModel(shape=(n, n, n), tau=0.9, precision=precision, solid=solid, periodic=(True, True, False),
+                       bc_axis=2, bc_low="pressure", bc_high="pressure", rho_low=1.003, rho_high=0.997,
+                       body_force=(1e-5, 0, 0), device="cpu")
+        s = FluidSolver(m, threads=1)
+        out = s.run(m.state(), m.state(), 25)
+        f = out.f.numpy().copy()
+        s.close()
+        return m.step_config().flat_index, f
+
+    was_flat, flat = run()
+    orig = lbm.FluidModel.step_config
+    monkeypatch.setattr(lbm.FluidModel, "step_config",
+                        lambda self, macro=False: dataclasses.replace(orig(self, macro), flat_index=False))
+    was_flat2, wide = run()
+    assert was_flat and not was_flat2
+    assert np.abs(flat).max() > 1e-4
+    np.testing.assert_array_equal(wide, flat)
+
+
 # --- stability at the extremes -----------------------------------------------------------
 @pytest.mark.parametrize("tau", [0.5 + 1e-3, 0.51, 0.6, 1.0, 2.0, 5.0, 10.0])
 def test_poiseuille_extreme_tau_accurate_or_loud(tau):
