@@ -3,8 +3,8 @@ partially saturated cells (Noble & Torczynski), in one kernel that reads each po
 once and writes it once.
 
 Storage holds the deviation from the rest equilibrium, ``g_q = f_q - w_q`` (as FluidX3D
-publishes), in the storage dtype; arithmetic runs in the compute dtype (fp64 for fp64
-storage, fp32 otherwise).  Layout is structure of arrays ``f[q, cell]`` with
+publishes), in the storage dtype — times 2^12 for fp16 (:func:`storage_scale`) —; arithmetic
+runs in the compute dtype (fp64 for fp64 storage, fp32 otherwise).  Layout is structure of arrays ``f[q, cell]`` with
 ``cell = (z * ny + y) * nx + x``; the launch is one-dimensional, thread t taking cell
 ``cell0 + t`` (neighbouring threads touch neighbouring x: coalesced on a GPU; ``cell0``
 offsets a slab so that the CPU can launch slabs from a thread pool) or, with ``compact``, the
