@@ -1,13 +1,22 @@
 #!/usr/bin/env bash
 # GPU session stages, run after the warp wheel is installed in ~/site (docs/performance.md, "GPU session").
 # usage: bash scripts/gpu_session.sh STAGE...
-#   info lbm graphs dem coupled frozen fluidization perf core experiments probe frozen_old all validate quick
+#   next info lbm graphs dem coupled frozen fluidization perf core experiments probe frozen_old frozen_base all
+#   validate quick
 # A packing made on the CPU (gpu_inputs/default_packing.npz, carried) spares the GPU the packing run.
 # Each stage logs under $OUT and has its own timeout, so a slow stage cannot cost the others' results.
 export PYTHONPATH=~/site:$PWD:$PYTHONPATH PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 L="python3 -m warp_lbmdem.cli"
 PK=""; [ -f gpu_inputs/default_packing.npz ] && PK="--packing gpu_inputs/default_packing.npz"
+# "next": what the open targets need first (docs/performance.md "Not done yet"): fp16/fp32 256³ and
+# the frozen bed, where the frozen step's time goes, and the same figures from the tree before
+# entries 15–17 (gpu_inputs/base, `git archive 81430bf warp_lbmdem kernels scenes`) on the same card
+args=()
+for stage in "$@"; do
+  if [ "$stage" = next ]; then args+=(info core probe frozen_base); else args+=("$stage"); fi
+done
+set -- "${args[@]}"
 for stage in "$@"; do
   t0=$(date +%s)
   case $stage in
@@ -57,6 +66,7 @@ PY
     probe) timeout ${PROBE_S:-200} python3 scripts/gpu_frozen_probe.py ${FROZEN_CPD:-36} cuda:0 2>&1 | grep '^{' \
              | tee "$OUT/frozen_probe.txt" ;;
     experiments) timeout ${EXP_S:-120} python3 scripts/gpu_experiments.py 256 2>&1 | grep '^{' | tee "$OUT/experiments.txt" ;;
+    frozen_base) OLD_TREE=base OLD_PRECISIONS="fp16 fp32" bash "$0" frozen_old ;;
     frozen_old) # the frozen bed with the kernel tree in gpu_inputs/pre_fast (an older commit's
                 # warp_lbmdem/ and kernels/), for a same-card comparison
                 ( cd gpu_inputs/${OLD_TREE:-pre_fast} && export PYTHONPATH=~/site:$PWD
