@@ -124,6 +124,7 @@ class StepConfig:
     compact: bool = False  # with mask (no macro): launch over a list of the fluid cells, not the lattice
     fp16_rounding: str = "stochastic"  # stochastic | nearest (biased: slow modes stagnate; a speed probe)
     solid_write: bool = False  # a probe: cells inside grains write zero populations (whole-lattice launch)
+    max_registers: int = 0  # a probe: cap the registers per thread on CUDA (0: the compiler's choice)
     flat_index: bool = False  # 19 × cells < 2^31: address populations by one 32-bit index into f's flat view
 
     @property
@@ -285,7 +286,8 @@ def make_step_kernel(cfg: StepConfig):
                     )
         return out
 
-    @wp.kernel(enable_backward=False, module="unique", module_options={"max_unroll": 32, "enable_backward": False})
+    @wp.kernel(enable_backward=False, module="unique", module_options={"max_unroll": 32, "enable_backward": False},
+               cuda_max_registers=cfg.max_registers or None)
     def stream_collide(
         f_in: wp.array2d(dtype=S),
         flags: wp.array(dtype=wp.uint8),

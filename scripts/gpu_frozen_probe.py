@@ -72,6 +72,8 @@ variants = [
     ("whole lattice (the default)", base, cells, {}),
     ("whole lattice, cells inside grains write zeros (full sectors)", dataclasses.replace(base, solid_write=True),
      cells, {}),
+    ("whole lattice, registers capped at 64 (8 B spilled; 32 warps an SM instead of 28)",
+     dataclasses.replace(base, max_registers=64), cells, {}),
     ("list, no PSM cells in the table", dataclasses.replace(base, compact=True), n_act,
      {IDX_ACTIVE: active, IDX_PSM_INDEX: no_entries, IDX_CELL_EPS: no_eps}),
     ("list, PSM compiled out (bounce-back bed)", dataclasses.replace(nopsm, compact=True), n_act,

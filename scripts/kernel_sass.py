@@ -30,6 +30,7 @@ VARIANTS = {
     "empty_fp64": dict(BOX, precision="fp64"),
     "frozen": dict(BED, solid=True, psm=True, fixed_grains=True, exchange=False, mask=True, compact=True),
     "moving": dict(BED, psm=True, moving_solid=True),
+    "frozen_64regs": dict(BED, solid=True, psm=True, fixed_grains=True, exchange=False, mask=True, max_registers=64),
 }
 
 
