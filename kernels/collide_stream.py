@@ -865,8 +865,8 @@ def make_step_kernel(cfg: StepConfig):
                 v = float(out[q])
                 if wp.static(not RAW):
                     v = v * float(wp.static(SCALE))
-                r = h * wp.uint32(wp.int32(wp.static(_DITHER_MULT[q])))
-                b = (wp.cast(v, wp.int32) + wp.int32(r >> wp.uint32(19))) & wp.int32(-8192)
+                hq = h * wp.uint32(wp.int32(wp.static(_DITHER_MULT[q])))
+                b = (wp.cast(v, wp.int32) + wp.int32(hq >> wp.uint32(19))) & wp.int32(-8192)
                 o = S(wp.cast(b, wp.float32))
                 if wp.static(FLAT):
                     store_flat(f_out, wp.static(q) * n_cells + cell, o)

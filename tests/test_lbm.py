@@ -128,6 +128,17 @@ def test_flat_index_matches_the_2d_index(monkeypatch, precision):
     np.testing.assert_array_equal(wide, flat)
 
 
+@pytest.mark.parametrize("cfg", [dict(psm=True), dict(psm=True, moving_solid=True),
+                                 dict(psm=True, fixed_grains=True, exchange=False, solid=True, mask=True)])
+def test_fp16_kernel_builds_with_grains(cfg):
+    """fp16 storage with partially saturated cells of moving, spinning and fixed grains compiles (a
+    name shared by the rounding and the grain-velocity code once broke the moving configurations)."""
+    from warp_lbmdem.kernels.collide_stream import StepConfig
+
+    kernel = make_step_kernel(StepConfig(precision="fp16", **cfg))
+    kernel.module.load(wp.get_device("cpu"))
+
+
 # --- stability at the extremes -----------------------------------------------------------
 @pytest.mark.parametrize("tau", [0.5 + 1e-3, 0.51, 0.6, 1.0, 2.0, 5.0, 10.0])
 def test_poiseuille_extreme_tau_accurate_or_loud(tau):
