@@ -324,24 +324,6 @@ def hydrodynamic_force(
 
 
 @wp.kernel(enable_backward=False)
-def cell_solid_fraction(
-    psm_index: wp.array(dtype=wp.int32),
-    psm_particle: wp.array2d(dtype=wp.int32),
-    psm_eps: wp.array2d(dtype=float),
-    eps_out: wp.array(dtype=float),
-):
-    """Total ε of every cell (0 outside grains): the per-cell field a frozen bed's step reads."""
-    cell = wp.tid()
-    e = psm_index[cell]
-    s = float(0.0)
-    if e >= 0:
-        for k in range(psm_particle.shape[1]):
-            if psm_particle[e, k] >= 0:
-                s += psm_eps[e, k]
-    eps_out[cell] = s
-
-
-@wp.kernel(enable_backward=False)
 def solid_fraction_field(
     psm_cell: wp.array(dtype=wp.int32),
     psm_particle: wp.array2d(dtype=wp.int32),

@@ -114,9 +114,8 @@ class PsmLattice:
                               nx, ny, nz, px, py, pz], outputs=[self.model.flags], device=d)
             wp.launch(vk.release_stale_flags, dim=self.model.cell_count, inputs=[a.psm_index],
                       outputs=[self.model.flags], device=d)
-        if self.model.fixed_grains:
-            wp.launch(vk.cell_solid_fraction, dim=self.model.cell_count,
-                      inputs=[a.psm_index, a.psm_particle, a.psm_eps], outputs=[a.cell_eps], device=d)
+        if self.model.fixed_grains:  # the per-cell ε a frozen bed's step reads
+            self._fill_solid_fraction(a.cell_eps)
         if wp.get_device(d).is_capturing:
             wp.launch(_count_event, dim=1, inputs=[self._device_voxelisations], device=d)
         else:
@@ -175,10 +174,15 @@ class PsmLattice:
         """Total ε per cell as a numpy array (nz, ny, nx)."""
         nx, ny, nz = self.model.shape
         eps = wp.zeros(self.model.cell_count, dtype=float, device=self.device)
+        self._fill_solid_fraction(eps)
+        return eps.numpy().reshape(nz, ny, nx)
+
+    def _fill_solid_fraction(self, eps):
+        """eps[cell] = total ε (at most 1) of every cell, 0 outside the grains (device work only)."""
         a = self.arrays
+        eps.zero_()
         wp.launch(vk.solid_fraction_field, dim=self.capacity,
                   inputs=[a.psm_cell, a.psm_particle, a.psm_eps, self.n_entries], outputs=[eps], device=self.device)
-        return eps.numpy().reshape(nz, ny, nx)
 
     def entries_used(self):
         return int(self.n_entries.numpy()[0])

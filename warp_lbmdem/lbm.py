@@ -489,8 +489,8 @@ class FluidSolver:
         use = 0
         if m.solid is not None or m.moving_solids:
             use = 2 if (placeholders and m.moving_solids) else 1
-        wp.launch(reduce.total_mass_momentum, dim=m.cell_count, inputs=[state.f, m.flags, use, wp.float64(1.0 / m.storage_scale), self._totals],
-                  device=self.device)
+        wp.launch(reduce.total_mass_momentum, dim=m.cell_count,
+                  inputs=[state.f, m.flags, use, wp.float64(1.0 / m.storage_scale), self._totals], device=self.device)
         t = self._totals.numpy()
         return float(t[0]), t[1:4].copy()
 
