@@ -207,6 +207,14 @@ def make_step_kernel(cfg: StepConfig):
         ...
 
     @wp.func
+    def store_pop(f: wp.array2d(dtype=S), q: int, cell: int, n_cells: int, v: S):
+        """f[q, cell] = v, through the flat index where the lattice allows it."""
+        if wp.static(FLAT):
+            store_flat(f, q * n_cells + cell, v)
+        else:
+            f[q, cell] = v
+
+    @wp.func
     def stored_moments(f: wp.array2d(dtype=S), cell: int) -> wp.types.vector(length=4, dtype=C):
         """(ρ − 1, j) of the populations stored at a cell (f − w, so Σ f is ρ − 1)."""
         d = C(0.0)
@@ -345,8 +353,7 @@ def make_step_kernel(cfg: StepConfig):
                 if wp.static(SOLID_WRITE):
                     # probe (scripts/gpu_frozen_probe.py): full 32-byte sectors of writes around grains
                     for q in range(Q):
-                        if wp.static(FLAT):
-                            store_flat(f_out, wp.static(q) * n_cells + cell, S(0.0))
+                        store_pop(f_out, q, cell, n_cells, S(0.0))
                 return
         if wp.static(SOLID and not MASK):
             fl = flags[cell]
@@ -867,18 +874,10 @@ def make_step_kernel(cfg: StepConfig):
                     v = v * float(wp.static(SCALE))
                 hq = h * wp.uint32(wp.int32(wp.static(_DITHER_MULT[q])))
                 b = (wp.cast(v, wp.int32) + wp.int32(hq >> wp.uint32(19))) & wp.int32(-8192)
-                o = S(wp.cast(b, wp.float32))
-                if wp.static(FLAT):
-                    store_flat(f_out, wp.static(q) * n_cells + cell, o)
-                else:
-                    f_out[q, cell] = o
+                store_pop(f_out, q, cell, n_cells, S(wp.cast(b, wp.float32)))
         else:
             for q in range(Q):
-                o = S(out[q] * C(wp.static(SCALE if (FP16 and not RAW) else 1.0)))
-                if wp.static(FLAT):
-                    store_flat(f_out, wp.static(q) * n_cells + cell, o)
-                else:
-                    f_out[q, cell] = o
+                store_pop(f_out, q, cell, n_cells, S(out[q] * C(wp.static(SCALE if (FP16 and not RAW) else 1.0))))
 
     return stream_collide
 
