@@ -219,3 +219,17 @@ def test_dem_advance_replays_graphs_like_run():
     model.set_material(model.material)
     solver_b.advance(b, 20, graphs=True, chunk=20)
     assert next(iter(solver_b._graphs.values()))[0] is not graph
+
+
+def test_benchmark_timing_captures_its_graphs_before_the_clock():
+    """`bench coupled` times `advance` from graphs: the warm-up captures both pair graphs (with and
+    without the macroscopic fields), so no capture (Python launches, instantiation) is timed."""
+    from warp_lbmdem.bench import _timed_steps
+    from warp_lbmdem.scene import load_scene
+    from warp_lbmdem.simulation import Simulation
+
+    sim = Simulation(load_scene("sphere_array_sc", overrides=["domain.cells_per_diameter=8"]), device=DEVICE)
+    sim.use_graphs = True
+    t, replays, stages = _timed_steps(sim, 6)
+    assert sim.graph_captures == 2 and len(sim._graphs) == 2
+    assert replays == 3 and t > 0.0 and stages["fluid"] > 0.0

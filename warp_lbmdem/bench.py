@@ -144,22 +144,31 @@ def _fmt(v):
 
 def _timed_steps(sim, steps):
     """(seconds per step with no synchronisation inside the loop — graphs on CUDA —, graph
-    replays used, seconds per stage from a second run synchronised around each stage)."""
-    sim.advance(2)  # warm-up: module load, neighbour lists, the graphs' capture
-    sim.advance(2)
+    replays used, seconds per stage from a second run synchronised around each stage).
+
+    The warm-up runs two pairs, so both of ``advance``'s graphs (a pair ending with or without the
+    macroscopic fields) are captured before the clock starts; the timed run is repeated and its
+    median taken, as ``bench_lbm`` does.  A capture inside the timed runs is an error."""
+    sim.advance(4)  # warm-up: module load, neighbour lists, the capture of both graphs
+    sim.advance(4)
     wp.synchronize_device(sim.device)
     replays = sim.graph_replays
+    captures = sim.graph_captures
     steps = max(2, steps - steps % 2)
-    t0 = time.perf_counter()
-    sim.advance(steps)
-    wp.synchronize_device(sim.device)
-    t = (time.perf_counter() - t0) / steps
-    replays = sim.graph_replays - replays
+    times = []
+    for _ in range(3 if sim.device.is_cuda else 1):
+        t0 = time.perf_counter()
+        sim.advance(steps)
+        wp.synchronize_device(sim.device)
+        times.append((time.perf_counter() - t0) / steps)
+    if sim.graph_captures != captures:
+        raise RuntimeError(f"bench: {sim.graph_captures - captures} graph capture(s) inside the timed steps")
+    replays = (sim.graph_replays - replays) // len(times)
     timers = {}
     n_split = max(2, min(steps, 20))
     for _ in range(n_split):
         sim.step(timers=timers)
-    return t, replays, {k: v / n_split for k, v in timers.items()}
+    return float(np.median(times)), replays, {k: v / n_split for k, v in timers.items()}
 
 
 def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, viscosity=5e-5, bed="both"):

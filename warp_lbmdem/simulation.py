@@ -178,6 +178,7 @@ class Simulation:
         self._graphs = {}
         self._graph_error = None
         self.graph_replays = 0
+        self.graph_captures = 0  # graphs captured (a benchmark checks none is captured while timed)
         self.packing = packing
         self.particles = None
         self.psm = None
@@ -654,6 +655,7 @@ class Simulation:
             self.dem_solver.prepare_capture(st)
             books += [st.time, st.step_count, self.psm.force_reductions]
         try:
+            self.graph_captures += 1
             with wp.ScopedCapture(device=self.device) as cap:
                 self._step_work(False)
                 self._step_work(macro_last)
