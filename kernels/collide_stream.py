@@ -30,6 +30,7 @@ Boundaries
 """
 
 from dataclasses import dataclass
+from typing import Any
 from functools import lru_cache
 
 import numpy as np
@@ -126,6 +127,10 @@ class StepConfig:
     solid_write: bool = False  # a probe: cells inside grains write zero populations (whole-lattice launch)
     max_registers: int = 0  # a probe: cap the registers per thread on CUDA (0: the compiler's choice)
     flat_index: bool = False  # 19 × cells < 2^31: address populations by one 32-bit index into f's flat view
+    # with mask: a population that heads into a solid node is also stored in that node's slot of the
+    # opposite direction, which is where the next step's pull reads the bounce-back from (cells
+    # inside grains are never updated); the pull's addresses then do not wait on the mask
+    bounce_slots: bool = False
 
     @property
     def storage_dtype(self):
@@ -181,7 +186,8 @@ def make_step_kernel(cfg: StepConfig):
     RAW = FP16 and not PSM
     UNSCALE = FP16 and not RAW
     FLAT = cfg.flat_index
-    SOLID_WRITE = cfg.solid_write and MASK and not COMPACT
+    BSLOT = cfg.bounce_slots and MASK
+    SOLID_WRITE = cfg.solid_write and MASK and not COMPACT and not BSLOT
     PERIODIC = (PX, PY, PZ)
     # axes that end in a bounce-back wall (non periodic, not the Zou-He axis)
     WALL = tuple((not PERIODIC[a]) and a != BCA for a in range(3))
@@ -213,6 +219,24 @@ def make_step_kernel(cfg: StepConfig):
             store_flat(f, q * n_cells + cell, v)
         else:
             f[q, cell] = v
+
+    @wp.func
+    def toward(ex: int, ey: int, ez: int, ox_m: int, ox_p: int, oy_m: int, oy_p: int, oz_m: int, oz_p: int) -> int:
+        """Flat offset of the node cell + e (e a lattice direction, constant after inlining)."""
+        o = int(0)
+        if ex == 1:
+            o += ox_p
+        if ex == -1:
+            o += ox_m
+        if ey == 1:
+            o += oy_p
+        if ey == -1:
+            o += oy_m
+        if ez == 1:
+            o += oz_p
+        if ez == -1:
+            o += oz_m
+        return o
 
     @wp.func
     def stored_moments(f: wp.array2d(dtype=S), cell: int) -> wp.types.vector(length=4, dtype=C):
@@ -451,6 +475,7 @@ def make_step_kernel(cfg: StepConfig):
                 sz = zp
             bounce = False
             unknown = False
+            solid_b = False  # a link to a solid node whose bounce-back sits in that node's slot (BSLOT)
             if wp.static(outside_bc(q)):
                 if wp.static(BCA == 0):
                     unknown = sx < 0
@@ -471,7 +496,10 @@ def make_step_kernel(cfg: StepConfig):
                 # unknown Zou-He population is rebuilt below, and reads this cell meanwhile)
                 if wp.static(SOLID and q != 0):
                     if wp.static(MASK):
-                        bounce = bounce or (lm & wp.uint32(wp.static(1 << q))) != wp.uint32(0)
+                        if wp.static(BSLOT):
+                            solid_b = (lm & wp.uint32(wp.static(1 << q))) != wp.uint32(0)
+                        else:
+                            bounce = bounce or (lm & wp.uint32(wp.static(1 << q))) != wp.uint32(0)
                     else:
                         if not bounce and not unknown:
                             bounce = flags[(sz * ny + sy) * nx + sx] != wp.uint8(0)
@@ -492,13 +520,13 @@ def make_step_kernel(cfg: StepConfig):
                 if wp.static(FLAT):
                     # one 32-bit index per load (a 2-D index costs two 64-bit products and adds)
                     idx = wp.static(q) * n_cells + nbr
-                    if wp.static(outside_bc(q) or outside_wall(q) or (SOLID and q != 0)):
+                    if wp.static(outside_bc(q) or outside_wall(q) or (SOLID and q != 0 and not BSLOT)):
                         idx = wp.where(bounce or unknown, wp.static(OPP[q]) * n_cells + cell, idx)
                     v = C(load_flat(f_in, idx))
                 else:
                     row = wp.static(q)
                     col = nbr
-                    if wp.static(outside_bc(q) or outside_wall(q) or (SOLID and q != 0)):
+                    if wp.static(outside_bc(q) or outside_wall(q) or (SOLID and q != 0 and not BSLOT)):
                         row = wp.where(bounce, wp.static(OPP[q]), wp.static(q))
                         col = wp.where(bounce or unknown, cell, nbr)
                     v = C(f_in[row, wp.max(col, 0)])
@@ -510,7 +538,7 @@ def make_step_kernel(cfg: StepConfig):
                 if wp.static(SOLID and PSM and q != 0):
                     # link to a node wholly inside a grain: the bounce gives the fluid
                     # 2 f e_q of momentum, which the grain must lose (momentum exchange)
-                    fb = wp.where(bounce, C(2.0) * (v + C(wp.static(W[q]))), C(0.0))
+                    fb = wp.where(bounce or solid_b, C(2.0) * (v + C(wp.static(W[q]))), C(0.0))
                     mem = mem + V3(fb * C(wp.static(float(E[q][0]))), fb * C(wp.static(float(E[q][1]))),
                                    fb * C(wp.static(float(E[q][2]))))
             else:
@@ -874,10 +902,24 @@ def make_step_kernel(cfg: StepConfig):
                     v = v * float(wp.static(SCALE))
                 hq = h * wp.uint32(wp.int32(wp.static(_DITHER_MULT[q])))
                 b = (wp.cast(v, wp.int32) + wp.int32(hq >> wp.uint32(19))) & wp.int32(-8192)
-                store_pop(f_out, q, cell, n_cells, S(wp.cast(b, wp.float32)))
+                sv = S(wp.cast(b, wp.float32))
+                store_pop(f_out, q, cell, n_cells, sv)
+                if wp.static(BSLOT and q != 0):
+                    if (lm & wp.uint32(wp.static(1 << OPP[q]))) != wp.uint32(0):
+                        store_pop(f_out, wp.static(OPP[q]), cell + toward(wp.static(E[q][0]), wp.static(E[q][1]), wp.static(E[q][2]),
+                                                          ox_m, ox_p, oy_m, oy_p, oz_m, oz_p),
+                                  n_cells, sv)
         else:
             for q in range(Q):
-                store_pop(f_out, q, cell, n_cells, S(out[q] * C(wp.static(SCALE if (FP16 and not RAW) else 1.0))))
+                sv = S(out[q] * C(wp.static(SCALE if (FP16 and not RAW) else 1.0)))
+                store_pop(f_out, q, cell, n_cells, sv)
+                if wp.static(BSLOT and q != 0):
+                    # population q heads into the solid node cell + e_q: the next step's pull of
+                    # direction opp(q) there reads it back (halfway bounce-back, no mask before the loads)
+                    if (lm & wp.uint32(wp.static(1 << OPP[q]))) != wp.uint32(0):
+                        store_pop(f_out, wp.static(OPP[q]), cell + toward(wp.static(E[q][0]), wp.static(E[q][1]), wp.static(E[q][2]),
+                                                          ox_m, ox_p, oy_m, oy_p, oz_m, oz_p),
+                                  n_cells, sv)
 
     return stream_collide
 
@@ -902,3 +944,24 @@ def build_link_mask(flags: wp.array(dtype=wp.uint8), nx: int, ny: int, nz: int, 
             if flags[(sz * ny + sy) * nx + sx] != wp.uint8(0):
                 m = m | (wp.uint32(1) << wp.uint32(q))
     link_mask[cell] = m
+
+
+@wp.kernel(enable_backward=False)
+def prime_bounce_slots(f: wp.array2d(dtype=Any), link_mask: wp.array(dtype=wp.uint32), nx: int, ny: int, nz: int,
+                       px: int, py: int, pz: int, src_offsets: wp.array(dtype=wp.vec3i), opp: wp.array(dtype=wp.int32)):
+    """Fill the bounce slots of a state that no step wrote (``StepConfig.bounce_slots``): for every
+    fluid cell c and solid link q (the node s = c - e_q it pulls q from is solid),
+    f[q, s] = f[opp(q), c], the bounce-back the step's pull reads at s.  In place: it reads fluid
+    cells' populations and writes solid cells' slots, each slot by one cell."""
+    z, y, x = wp.tid()
+    cell = (z * ny + y) * nx + x
+    m = link_mask[cell]
+    if (m & wp.uint32(1)) != wp.uint32(0):
+        return
+    for q in range(1, src_offsets.shape[0]):
+        if (m & (wp.uint32(1) << wp.uint32(q))) != wp.uint32(0):
+            o = src_offsets[q]
+            sx = wrap_index(x + o[0], nx, px)
+            sy = wrap_index(y + o[1], ny, py)
+            sz = wrap_index(z + o[2], nz, pz)
+            f[q, (sz * ny + sy) * nx + sx] = f[opp[q], cell]

@@ -24,7 +24,11 @@ a, b = sim.fluid_state, sim._spare
 psm = sim.psm.arrays
 cells = model.cell_count
 n_fluid = int(cells - model.solid.sum())
-base = dataclasses.replace(model.step_config(), compact=False)
+solver.ensure_bounce_slots(a)
+# the solver's kernel: bounce-back stored in the solid nodes' slots (entry 19); "pull" is the kernel
+# before it (the pull reads the cell's own opposite population where the link mask says solid)
+base = dataclasses.replace(model.step_config(), compact=False, bounce_slots=solver.bounce_slots)
+pull = dataclasses.replace(base, bounce_slots=False)
 repeats = int(os.environ.get("PROBE_REPEATS", "20" if dev.is_cuda else "2"))
 
 
@@ -67,16 +71,19 @@ empty = dataclasses.replace(base, periodic=(True, True, True), bc_axis=-1, bc_lo
                             solid=False, psm=False, fixed_grains=False, mask=False)
 nopsm = dataclasses.replace(base, psm=False, fixed_grains=False)
 periodic = dict(periodic=(True, True, True), bc_axis=-1, bc_low="none", bc_high="none")
-variants = [
-    ("fluid-cell list", dataclasses.replace(base, compact=True), n_act, {IDX_ACTIVE: active}),
-    ("whole lattice (the default)", base, cells, {}),
-    ("whole lattice, cells inside grains write zeros (full sectors)", dataclasses.replace(base, solid_write=True),
-     cells, {}),
-    ("whole lattice, registers capped at 64 (8 B spilled; 32 warps an SM instead of 28)",
-     dataclasses.replace(base, max_registers=64), cells, {}),
-    ("list, no PSM cells in the table", dataclasses.replace(base, compact=True), n_act,
+variants = [  # most telling first: each row prints as it is timed
+    ("whole lattice, bounce slots (the default)", base, cells, {}),
+    ("fluid-cell list, bounce slots", dataclasses.replace(base, compact=True), n_act, {IDX_ACTIVE: active}),
+    ("whole lattice, pull bounce (before entry 19)", pull, cells, {}),
+    ("fluid-cell list, pull bounce", dataclasses.replace(pull, compact=True), n_act, {IDX_ACTIVE: active}),
+    ("empty box kernel, same lattice", empty, cells, {}),
+    ("list, bounce slots, registers capped at 64", dataclasses.replace(base, compact=True, max_registers=64), n_act,
+     {IDX_ACTIVE: active}),
+    ("whole lattice, pull, cells inside grains write zeros (full sectors)",
+     dataclasses.replace(pull, solid_write=True), cells, {}),
+    ("list, bounce slots, no PSM cells in the table", dataclasses.replace(base, compact=True), n_act,
      {IDX_ACTIVE: active, IDX_PSM_INDEX: no_entries, IDX_CELL_EPS: no_eps}),
-    ("list, PSM compiled out (bounce-back bed)", dataclasses.replace(nopsm, compact=True), n_act,
+    ("list, bounce slots, PSM compiled out (bounce-back bed)", dataclasses.replace(nopsm, compact=True), n_act,
      {IDX_ACTIVE: active}),
     ("list, PSM out, periodic z (no pressure faces)", dataclasses.replace(nopsm, compact=True, **periodic), n_act,
      {IDX_ACTIVE: active}),
@@ -84,7 +91,6 @@ variants = [
      dataclasses.replace(nopsm, compact=True, **periodic), cells, {IDX_ACTIVE: active_all, IDX_MASK: zero_mask}),
     ("whole lattice, PSM out, periodic, mask zero", dataclasses.replace(nopsm, **periodic), cells,
      {IDX_MASK: zero_mask}),
-    ("empty box kernel, same lattice", empty, cells, {}),
 ]
 rows = []
 for name, cfg, dim, patch in variants:

@@ -29,6 +29,11 @@ VARIANTS = {
     "empty_fp16_nearest": dict(BOX, precision="fp16", fp16_rounding="nearest"),
     "empty_fp64": dict(BOX, precision="fp64"),
     "frozen": dict(BED, solid=True, psm=True, fixed_grains=True, exchange=False, mask=True, compact=True),
+    "frozen_lattice": dict(BED, solid=True, psm=True, fixed_grains=True, exchange=False, mask=True),
+    "frozen_slots": dict(BED, solid=True, psm=True, fixed_grains=True, exchange=False, mask=True, compact=True,
+                         bounce_slots=True),
+    "frozen_lattice_slots": dict(BED, solid=True, psm=True, fixed_grains=True, exchange=False, mask=True,
+                                 bounce_slots=True),
     "moving": dict(BED, psm=True, moving_solid=True),
     "frozen_64regs": dict(BED, solid=True, psm=True, fixed_grains=True, exchange=False, mask=True, max_registers=64),
 }

@@ -333,12 +333,14 @@ def test_fluid_cell_list_launch_matches_the_lattice_launch():
     partially saturated cells of two grains at rest, fully covered bounce-back cells and
     pressure faces on a non-periodic axis.  Without the exchange (a frozen bed) the kernel reads
     each cell's total ε from a per-cell field instead of the grain slots: the populations are the
-    same bit for bit."""
+    same bit for bit.  The old bounce-back (the pull reads the cell's own opposite population where
+    the link mask says solid) gives the fluid cells' populations and the exchange bit for bit as
+    the bounce slots (the default), with both launches."""
     from warp_lbmdem.coupling import PsmLattice
     from warp_lbmdem.flows import FULLY_COVERED
     from warp_lbmdem.lbm import FluidModel, FluidSolver
 
-    def run(compact, exchange):
+    def run(compact, exchange, bounce_slots=True):
         model = FluidModel(shape=(14, 12, 16), tau=0.7, psm=True, fixed_grains=True, psm_exchange=exchange,
                            periodic=(True, True, False), bc_axis=2, bc_low="pressure", bc_high="pressure",
                            rho_low=1.002, rho_high=0.998, device="cpu")
@@ -347,7 +349,8 @@ def test_fluid_cell_list_launch_matches_the_lattice_launch():
         psm.update(wp.array([[4.0, 6.0, 6.5], [11.0, 5.0, 10.0]], dtype=wp.vec3, device="cpu"), zero, zero,
                    wp.array([3.6, 3.1], dtype=float, device="cpu"))
         model.set_solid(psm.solid_fraction() >= FULLY_COVERED)
-        solver = FluidSolver(model, threads=1, compact=compact)
+        solver = FluidSolver(model, threads=1, compact=compact, bounce_slots=bounce_slots)
+        assert solver.bounce_slots == bounce_slots
         a, b = model.state(), model.state()
         for i in range(30):
             solver.step(a, b, macro=(i % 10 == 9), psm=psm.arrays)
@@ -366,3 +369,9 @@ def test_fluid_cell_list_launch_matches_the_lattice_launch():
         _, f2, x2, _ = run(compact, False)
         np.testing.assert_array_equal(f2, f0)
         assert not x2.any()  # no exchange written
+    fluid = (s0._link_mask.numpy() & 1) == 0
+    for compact, exchange in ((False, True), (True, True), (False, False)):
+        _, f3, x3, _ = run(compact, exchange, bounce_slots=False)
+        np.testing.assert_array_equal(f3[:, fluid], f0[:, fluid])
+        if exchange:
+            np.testing.assert_array_equal(x3, x0)

@@ -100,6 +100,50 @@ def test_slab_launch_bit_identical(precision):
     assert np.array_equal(results[0], results[2])
 
 
+@pytest.mark.parametrize("precision", ["fp32", "fp16", "fp64"])
+def test_bounce_slots_match_the_pulled_bounce_back(precision):
+    """Fixed solids: a population heading into a solid node is stored in that node's slot, where the
+    next step's pull reads its bounce-back (FluidSolver.bounce_slots, the default) instead of the
+    pull choosing the cell's own opposite population by the link mask.  Both give the fluid cells'
+    populations bit for bit: a sphere, a solid slab across the periodic x boundary, walls on y,
+    pressure faces on z, a body force, and a non-uniform start whose slots the first step primes.
+    Skipping the priming, or a write to f without mark_modified, changes the result."""
+    n = 10
+    solid = flows.sphere_mask(n, 3.0)
+    solid[2:5, :, 0] = True  # (z, y, x): solid cells on x = 0 beside x = n - 1 through the periodic wrap
+    rng = np.random.default_rng(5)
+    u0 = rng.uniform(-0.01, 0.01, size=(n, n, n, 3))
+
+    def run(bounce_slots, prime=True, poke=False):
+        m = FluidModel(shape=(n, n, n), tau=0.9, precision=precision, solid=solid, periodic=(True, False, False),
+                       bc_axis=2, bc_low="pressure", bc_high="pressure", rho_low=1.003, rho_high=0.997,
+                       body_force=(1e-5, 0, 0), device="cpu")
+        s = FluidSolver(m, threads=2, bounce_slots=bounce_slots)
+        a, b = m.state(u=u0), m.state()
+        if not prime:
+            a._bounce_token = s._token  # pretend a step wrote the slots
+        for i in range(20):
+            s.step(a, b, macro=(i == 19))
+            a, b = b, a
+            if poke and i == 9:
+                f = a.f.numpy()
+                f[:, ~solid.reshape(-1)] *= 0.5
+                a.f.assign(f)
+                if poke == "marked":
+                    a.mark_modified()
+        s.close()
+        return s.bounce_slots, a.f.numpy()[:, ~solid.reshape(-1)].copy()
+
+    on, f_slots = run(True)
+    off, f_pull = run(False)
+    assert on and not off
+    assert np.abs(f_pull).max() > 1e-4
+    np.testing.assert_array_equal(f_slots, f_pull)
+    assert not np.array_equal(run(True, prime=False)[1], f_pull)
+    np.testing.assert_array_equal(run(True, poke="marked")[1], run(False, poke="marked")[1])
+    assert not np.array_equal(run(True, poke="unmarked")[1], run(False, poke="unmarked")[1])
+
+
 @pytest.mark.parametrize("precision", ["fp32", "fp16"])
 def test_flat_index_matches_the_2d_index(monkeypatch, precision):
     """Lattices of 2^31 / 19 cells or more address populations through Warp's 2-D index

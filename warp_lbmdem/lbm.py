@@ -23,8 +23,9 @@ import warp as wp
 
 from .errors import SceneError, StabilityError
 from .kernels import collide_stream, reduce
-from .kernels.collide_stream import PSM_SLOTS, StepConfig, build_link_mask, make_step_kernel, storage_scale
-from .kernels.lattice import CS2, E, Q, W
+from .kernels.collide_stream import (PSM_SLOTS, StepConfig, build_link_mask, make_step_kernel, prime_bounce_slots,
+                                      storage_scale)
+from .kernels.lattice import CS2, E, OPP, Q, W
 from .units import check_tau, omega_minus_from_lambda
 
 __all__ = ["FluidModel", "FluidState", "FluidSolver", "PsmCoupling", "equilibrium", "U_MAX_GUARD"]
@@ -222,10 +223,17 @@ def _step_seed(step: int) -> int:
 
 
 class FluidState:
-    """Distributions and macroscopic fields; plain warp arrays."""
+    """Distributions and macroscopic fields; plain warp arrays.
+
+    Around fixed solids the cells inside them hold, in f, the populations their fluid neighbours
+    send into them (the bounce-back the next step reads, ``FluidSolver.bounce_slots``).  A state
+    that a step wrote has them; code that writes ``f`` of fluid cells directly between steps
+    calls :meth:`mark_modified`, and the next step refills them first.
+    """
 
     def __init__(self, model: FluidModel):
         self.model = model
+        self._bounce_token = None  # the solver whose step wrote this state's bounce slots
         n = model.cell_count
         C = model.compute_dtype
         self.f = wp.zeros((Q, n), dtype=model.storage_dtype, device=model.device)
@@ -246,7 +254,12 @@ class FluidState:
         g = self.f.numpy().astype(np.float64) / self.model.storage_scale
         return g.reshape(Q, nz, ny, nx) + _W.reshape(Q, 1, 1, 1)
 
+    def mark_modified(self):
+        """f was written from outside a step: the next step refills the bounce slots first."""
+        self._bounce_token = None
+
     def copy_from(self, other):
+        self._bounce_token = other._bounce_token
         wp.copy(self.f, other.f)
         wp.copy(self.rho, other.rho)
         wp.copy(self.u, other.u)
@@ -287,16 +300,22 @@ class FluidSolver:
     # off: on an H200 the frozen default bed at 36 cells/d stepped in 0.840 ms over the list and in
     # 0.807 ms over the lattice (docs/performance.md, log entry 13)
     compact_default = False
+    # fixed solids: the populations that bounce back are stored in the solid nodes' slots, so the
+    # pull's 19 loads need not wait for the link mask (docs/performance.md, log entry 19)
+    bounce_slots_default = True
 
-    def __init__(self, model: FluidModel, threads=None, compact=None):
+    def __init__(self, model: FluidModel, threads=None, compact=None, bounce_slots=None):
         self.model = model
         self.device = model.device
         mask = model.step_config().mask
         if compact is None:
             compact = self.compact_default and self.device.is_cuda
         self.compact = bool(compact) and mask
+        self.bounce_slots = bool(self.bounce_slots_default if bounce_slots is None else bounce_slots) and mask
+        self._token = object()  # marks the states whose bounce slots this solver's steps wrote
         self._kernels = {m: make_step_kernel(dataclasses.replace(model.step_config(macro=m),
-                                                                 compact=self.compact and not m))
+                                                                 compact=self.compact and not m,
+                                                                 bounce_slots=self.bounce_slots))
                          for m in (False, True)}
         C = model.compute_dtype
         self._V3 = wp.types.vector(3, C)
@@ -322,6 +341,8 @@ class FluidSolver:
             nx, ny, nz = model.shape
             p = model.periodic
             offsets = wp.array([wp.vec3i(*[-e for e in E[q]]) for q in range(Q)], dtype=wp.vec3i, device=d)
+            self._mask_args = [nx, ny, nz, int(p[0]), int(p[1]), int(p[2]), offsets,
+                               wp.array(np.asarray(OPP, dtype=np.int32), dtype=wp.int32, device=d)]
             self._link_mask = wp.zeros(model.cell_count, dtype=wp.uint32, device=d)
             wp.launch(build_link_mask, dim=(nz, ny, nx), inputs=[model.flags, nx, ny, nz, int(p[0]), int(p[1]),
                                                                  int(p[2]), offsets], outputs=[self._link_mask],
@@ -432,6 +453,7 @@ class FluidSolver:
         if m.psm and psm is None:
             raise ValueError("this fluid model has partially saturated cells: pass psm=")
         p = psm if psm is not None else self._no_psm
+        self.ensure_bounce_slots(state_in)
         launches = self._launches(state_in, state_out, macro, p)
         if self._pool is None or len(launches) == 1 or self.device.is_capturing:
             for launch in launches:  # a capture records the launches of its own thread only
@@ -446,6 +468,21 @@ class FluidSolver:
                                           record_cmd=True)
             self._advance.launch()
         self._steps += 1
+        state_out._bounce_token = self._token if self.bounce_slots else None
+
+    def ensure_bounce_slots(self, state: FluidState):
+        """Prime ``state``'s bounce slots unless a step of this solver wrote them (call it before a
+        graph capture, so the graph does not hold the priming)."""
+        if self.bounce_slots and state._bounce_token is not self._token:
+            self.prime_bounce_slots(state)
+
+    def prime_bounce_slots(self, state: FluidState):
+        """Write the bounce-back populations of ``state``'s fluid cells into the slots of the solid
+        nodes they head into (``bounce_slots``), as a step would have; in place."""
+        nx, ny, nz = self.model.shape
+        wp.launch(prime_bounce_slots, dim=(nz, ny, nx), inputs=[state.f, self._link_mask, *self._mask_args],
+                  device=self.device)
+        state._bounce_token = self._token
 
     def check(self, state: FluidState, step=None, u_max=U_MAX_GUARD):
         """Raise StabilityError if ρ or u of ``state`` (its last macro step) is non-finite or |u| > u_max.

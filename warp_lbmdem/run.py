@@ -66,6 +66,7 @@ def _restore(sim, step, arrays):
     if saved_scale != sim.fluid_model.storage_scale:
         f = f.astype(np.float64) * (sim.fluid_model.storage_scale / saved_scale)
     sim.fluid_state.f.assign(wp.array(f, dtype=sim.fluid_model.storage_dtype, device=sim.device))
+    sim.fluid_state.mark_modified()
     sim.step_count = int(step)
     sim.fluid_solver.steps_done = int(step)
     sim.history = {}

@@ -550,6 +550,8 @@ class Simulation:
         self._step_books()
         for cb in self.callbacks:
             cb(self)
+        if self.callbacks:
+            self.fluid_state.mark_modified()  # a callback may write f: the next step refills the bounce slots
 
     def _step_work(self, macro, clock=None):
         """The device work of one step, with no host read: it can be captured in a graph."""
@@ -650,6 +652,7 @@ class Simulation:
         fs = self.fluid_solver
         books = [fs._steps]
         buffers = (self.fluid_state, self._spare)  # a failed capture may stop after one swap
+        fs.ensure_bounce_slots(self.fluid_state)  # eagerly: a graph replays only the steps
         if moving:
             st = self.dem_state
             self.dem_solver.prepare_capture(st)
