@@ -33,7 +33,7 @@ per = {"fp32": 4, "fp16": 2}
 print(f"lattice {m.shape}, {n} cells, {len(fluid)} fluid ({len(fluid) / n:.3f}); built in {time.time() - t0:.0f} s")
 z, rem = np.divmod(fluid, nx * ny)
 y, x = np.divmod(rem, nx)
-per_q_src = []
+pull, slots, bounce_store = [], [], []
 for q in range(Q):
     ex, ey, ez = E[q]
     sx, sy, sz = (x - ex) % nx, (y - ey) % ny, z - ez  # periodic x, y; z ends in the pressure faces
@@ -41,20 +41,36 @@ for q in range(Q):
     src = (np.clip(sz, 0, nz - 1) * ny + sy) * nx + sx
     bounce = inside & solid[src]
     # the pulled address: the neighbour's population q, or this cell's opposite one (bounce)
-    row = np.where(bounce, OPP[q], q)
-    col = np.where(bounce | ~inside, fluid, src)
-    per_q_src.append((row, col))
+    pull.append((np.where(bounce, OPP[q], q), np.where(bounce | ~inside, fluid, src)))
+    # bounce slots (entry 19): always the neighbour's population q (a solid neighbour's slot holds
+    # the bounce-back), and population opp(q) also stored into the solid node it heads into
+    slots.append((np.full(len(fluid), q), np.where(inside, src, fluid)))
+    bounce_store.append((bounce, np.full(len(fluid), OPP[q]), src))  # (cells storing, row, column)
+
+
+def warp_sectors(warp, rows_cols, cps):
+    total = 0
+    for row, col in rows_cols:
+        key = (warp.astype(np.int64) * 2 * Q + row) * (n // cps + 1) + col // cps
+        total += len(np.unique(key))
+    return total
+
+
 for prec, b in per.items():
-    cells_per_sector = 32 // b
+    cps = 32 // b  # cells per sector
     useful = 2 * Q * len(fluid) * b
-    ideal = 2 * Q * len(np.unique(fluid // cells_per_sector)) * 32
+    ideal = 2 * Q * len(np.unique(fluid // cps)) * 32
     line = f"{prec}: useful {useful / 1e9:.3f} GB, L2-ideal sectors {ideal / 1e9:.3f} GB ({ideal / useful:.2f}x)"
     for launch, warp in (("list", np.arange(len(fluid)) // 32), ("lattice", fluid // 32)):
-        loads = 0
-        for row, col in per_q_src:
-            key = (warp.astype(np.int64) * 2 * Q + row) * (n // cells_per_sector + 1) + col // cells_per_sector
-            loads += len(np.unique(key))
-        stores = Q * len(np.unique(warp.astype(np.int64) * (n // cells_per_sector + 1) + fluid // cells_per_sector))
-        per_warp = (loads + stores) * 32
-        line += f", per-warp sectors ({launch} launch) {per_warp / 1e9:.3f} GB ({per_warp / useful:.2f}x)"
+        own = [(np.full(len(fluid), q), fluid) for q in range(Q)]
+        stores = warp_sectors(warp, own, cps)
+        per_warp = (warp_sectors(warp, pull, cps) + stores) * 32
+        line += f"\n  {launch} launch, pulled bounce: per-warp sectors {per_warp / 1e9:.3f} GB ({per_warp / useful:.2f}x)"
+        extra = sum(int(m.sum()) for m, _, _ in bounce_store)
+        bs = warp_sectors(warp, slots, cps) + stores
+        for m_, row, col in bounce_store:
+            key = (warp[m_].astype(np.int64) * 2 * Q + row[m_]) * (n // cps + 1) + col[m_] // cps
+            bs += len(np.unique(key))
+        line += (f"; bounce slots: {bs * 32 / 1e9:.3f} GB ({bs * 32 / useful:.2f}x, {extra / 1e6:.2f} M bounce "
+                 f"stores)")
     print(line + " per step")
