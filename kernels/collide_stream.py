@@ -126,6 +126,7 @@ class StepConfig:
     fp16_rounding: str = "stochastic"  # stochastic | nearest (biased: slow modes stagnate; a speed probe)
     solid_write: bool = False  # a probe: cells inside grains write zero populations (whole-lattice launch)
     max_registers: int = 0  # a probe: cap the registers per thread on CUDA (0: the compiler's choice)
+    late_exit: bool = False  # a probe, with bounce_slots: threads of solid cells return after the 19 loads, not before
     flat_index: bool = False  # 19 × cells < 2^31: address populations by one 32-bit index into f's flat view
     # with mask: a population that heads into a solid node is also stored in that node's slot of the
     # opposite direction, which is where the next step's pull reads the bounce-back from (cells
@@ -188,6 +189,9 @@ def make_step_kernel(cfg: StepConfig):
     FLAT = cfg.flat_index
     BSLOT = cfg.bounce_slots and MASK
     SOLID_WRITE = cfg.solid_write and MASK and not COMPACT and not BSLOT
+    # the lattice launch's solid threads test the mask only after the pull (their loads wasted, no
+    # load waits on another)
+    LATE_EXIT = cfg.late_exit and BSLOT and not COMPACT and not MACRO
     PERIODIC = (PX, PY, PZ)
     # axes that end in a bounce-back wall (non periodic, not the Zou-He axis)
     WALL = tuple((not PERIODIC[a]) and a != BCA for a in range(3))
@@ -370,7 +374,7 @@ def make_step_kernel(cfg: StepConfig):
         if wp.static(MASK and not COMPACT):
             # bit 0: the cell is solid; bit q: the link to the node it pulls direction q from is solid
             lm = link_mask[cell]
-            if (lm & wp.uint32(1)) != wp.uint32(0):
+            if (lm & wp.uint32(1)) != wp.uint32(0) and not wp.static(LATE_EXIT):
                 if wp.static(MACRO):
                     rho_out[cell] = C(1.0)
                     u_out[cell] = V3()
@@ -591,6 +595,9 @@ def make_step_kernel(cfg: StepConfig):
                     if not bounce and not moving_wall:
                         g[q] = C(f_in[q, src]) * C(wp.static(INV_SCALE))
 
+        if wp.static(LATE_EXIT):
+            if (lm & wp.uint32(1)) != wp.uint32(0):
+                return
         # Zou-He faces
         if wp.static(BC_LOW != "none"):
             c = x

@@ -77,6 +77,8 @@ variants = [  # most telling first: each row prints as it is timed
     ("whole lattice, pull bounce (before entry 19)", pull, cells, {}),
     ("fluid-cell list, pull bounce", dataclasses.replace(pull, compact=True), n_act, {IDX_ACTIVE: active}),
     ("empty box kernel, same lattice", empty, cells, {}),
+    ("whole lattice, bounce slots, solid threads return after the loads",
+     dataclasses.replace(base, late_exit=True), cells, {}),
     ("list, bounce slots, registers capped at 64", dataclasses.replace(base, compact=True, max_registers=64), n_act,
      {IDX_ACTIVE: active}),
     ("whole lattice, pull, cells inside grains write zeros (full sectors)",
