@@ -63,7 +63,7 @@ PY
             timeout 60 $L bench lbm --size 256 --steps 40 --precision $p --device cuda:0 --json 2>>"$OUT/core.err" \
               | tee -a "$OUT/core.json"
           done ;;
-    probe) timeout ${PROBE_S:-200} python3 scripts/gpu_frozen_probe.py ${FROZEN_CPD:-36} cuda:0 2>&1 | grep '^{' \
+    probe) timeout ${PROBE_S:-300} python3 scripts/gpu_frozen_probe.py ${FROZEN_CPD:-36} cuda:0 2>&1 | grep '^{' \
              | tee "$OUT/frozen_probe.txt" ;;
     experiments) timeout ${EXP_S:-120} python3 scripts/gpu_experiments.py 256 2>&1 | grep '^{' | tee "$OUT/experiments.txt" ;;
     frozen_base) OLD_TREE=base OLD_PRECISIONS="fp16 fp32" bash "$0" frozen_old ;;
