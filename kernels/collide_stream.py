@@ -903,30 +903,24 @@ def make_step_kernel(cfg: StepConfig):
             # constant (a bijection, so each is uniform).  Four operations per population
             # (docs/performance.md entries 7, 14 and 15: fp16 storage is bound by instruction issue)
             h = wp.uint32(wp.randi(wp.rand_init(seed[1], cell)))
-            for q in range(Q):
+        for q in range(Q):
+            if wp.static(DITHER):
                 v = float(out[q])
                 if wp.static(not RAW):
                     v = v * float(wp.static(SCALE))
                 hq = h * wp.uint32(wp.int32(wp.static(_DITHER_MULT[q])))
                 b = (wp.cast(v, wp.int32) + wp.int32(hq >> wp.uint32(19))) & wp.int32(-8192)
                 sv = S(wp.cast(b, wp.float32))
-                store_pop(f_out, q, cell, n_cells, sv)
-                if wp.static(BSLOT and q != 0):
-                    if (lm & wp.uint32(wp.static(1 << OPP[q]))) != wp.uint32(0):
-                        store_pop(f_out, wp.static(OPP[q]), cell + toward(wp.static(E[q][0]), wp.static(E[q][1]), wp.static(E[q][2]),
-                                                          ox_m, ox_p, oy_m, oy_p, oz_m, oz_p),
-                                  n_cells, sv)
-        else:
-            for q in range(Q):
+            else:
                 sv = S(out[q] * C(wp.static(SCALE if (FP16 and not RAW) else 1.0)))
-                store_pop(f_out, q, cell, n_cells, sv)
-                if wp.static(BSLOT and q != 0):
-                    # population q heads into the solid node cell + e_q: the next step's pull of
-                    # direction opp(q) there reads it back (halfway bounce-back, no mask before the loads)
-                    if (lm & wp.uint32(wp.static(1 << OPP[q]))) != wp.uint32(0):
-                        store_pop(f_out, wp.static(OPP[q]), cell + toward(wp.static(E[q][0]), wp.static(E[q][1]), wp.static(E[q][2]),
-                                                          ox_m, ox_p, oy_m, oy_p, oz_m, oz_p),
-                                  n_cells, sv)
+            store_pop(f_out, q, cell, n_cells, sv)
+            if wp.static(BSLOT and q != 0):
+                # population q heads into the solid node cell + e_q: the next step's pull of
+                # direction opp(q) there reads it back (halfway bounce-back, no mask before the loads)
+                if (lm & wp.uint32(wp.static(1 << OPP[q]))) != wp.uint32(0):
+                    to = toward(wp.static(E[q][0]), wp.static(E[q][1]), wp.static(E[q][2]),
+                                ox_m, ox_p, oy_m, oy_p, oz_m, oz_p)
+                    store_pop(f_out, wp.static(OPP[q]), cell + to, n_cells, sv)
 
     return stream_collide
 
