@@ -14,7 +14,9 @@ PK=""; [ -f gpu_inputs/default_packing.npz ] && PK="--packing gpu_inputs/default
 # entries 15–17 (gpu_inputs/base, `git archive 81430bf warp_lbmdem kernels scenes`) on the same card
 args=()
 for stage in "$@"; do
-  if [ "$stage" = next ]; then args+=(info core probe frozen_base); else args+=("$stage"); fi
+  # (experiments, with EXP_LBM empty: only the frozen bench over the fluid-cell list)
+  if [ "$stage" = next ]; then args+=(info core probe experiments frozen_base); export EXP_LBM=${EXP_LBM-}
+  else args+=("$stage"); fi
 done
 set -- "${args[@]}"
 for stage in "$@"; do
