@@ -925,6 +925,18 @@ def make_step_kernel(cfg: StepConfig):
     return stream_collide
 
 
+@wp.func
+def pull_source(x: int, y: int, z: int, o: wp.vec3i, nx: int, ny: int, nz: int, px: int, py: int, pz: int) -> int:
+    """Cell index of the node (x, y, z) + o that a pull reads from, wrapped on periodic axes; -1 if
+    it lies outside a non-periodic axis."""
+    sx = wrap_index(x + o[0], nx, px)
+    sy = wrap_index(y + o[1], ny, py)
+    sz = wrap_index(z + o[2], nz, pz)
+    if sx < 0 or sy < 0 or sz < 0:
+        return -1
+    return (sz * ny + sy) * nx + sx
+
+
 @wp.kernel(enable_backward=False)
 def build_link_mask(flags: wp.array(dtype=wp.uint8), nx: int, ny: int, nz: int, px: int, py: int, pz: int,
                     src_offsets: wp.array(dtype=wp.vec3i), link_mask: wp.array(dtype=wp.uint32)):
@@ -937,12 +949,9 @@ def build_link_mask(flags: wp.array(dtype=wp.uint8), nx: int, ny: int, nz: int, 
     if flags[cell] != wp.uint8(0):
         m = wp.uint32(1)
     for q in range(1, src_offsets.shape[0]):
-        o = src_offsets[q]
-        sx = wrap_index(x + o[0], nx, px)
-        sy = wrap_index(y + o[1], ny, py)
-        sz = wrap_index(z + o[2], nz, pz)
-        if sx >= 0 and sy >= 0 and sz >= 0:
-            if flags[(sz * ny + sy) * nx + sx] != wp.uint8(0):
+        src = pull_source(x, y, z, src_offsets[q], nx, ny, nz, px, py, pz)
+        if src >= 0:
+            if flags[src] != wp.uint8(0):
                 m = m | (wp.uint32(1) << wp.uint32(q))
     link_mask[cell] = m
 
@@ -961,8 +970,4 @@ def prime_bounce_slots(f: wp.array2d(dtype=Any), link_mask: wp.array(dtype=wp.ui
         return
     for q in range(1, src_offsets.shape[0]):
         if (m & (wp.uint32(1) << wp.uint32(q))) != wp.uint32(0):
-            o = src_offsets[q]
-            sx = wrap_index(x + o[0], nx, px)
-            sy = wrap_index(y + o[1], ny, py)
-            sz = wrap_index(z + o[2], nz, pz)
-            f[q, (sz * ny + sy) * nx + sx] = f[opp[q], cell]
+            f[q, pull_source(x, y, z, src_offsets[q], nx, ny, nz, px, py, pz)] = f[opp[q], cell]

@@ -341,12 +341,11 @@ class FluidSolver:
             nx, ny, nz = model.shape
             p = model.periodic
             offsets = wp.array([wp.vec3i(*[-e for e in E[q]]) for q in range(Q)], dtype=wp.vec3i, device=d)
-            self._mask_args = [nx, ny, nz, int(p[0]), int(p[1]), int(p[2]), offsets,
-                               wp.array(np.asarray(OPP, dtype=np.int32), dtype=wp.int32, device=d)]
+            self._mask_args = [nx, ny, nz, int(p[0]), int(p[1]), int(p[2]), offsets]  # the lattice's pull sources
+            self._opp = wp.array(np.asarray(OPP, dtype=np.int32), dtype=wp.int32, device=d)
             self._link_mask = wp.zeros(model.cell_count, dtype=wp.uint32, device=d)
-            wp.launch(build_link_mask, dim=(nz, ny, nx), inputs=[model.flags, nx, ny, nz, int(p[0]), int(p[1]),
-                                                                 int(p[2]), offsets], outputs=[self._link_mask],
-                      device=d)
+            wp.launch(build_link_mask, dim=(nz, ny, nx), inputs=[model.flags, *self._mask_args],
+                      outputs=[self._link_mask], device=d)
             if self.compact:
                 fluid = np.flatnonzero((self._link_mask.numpy() & 1) == 0).astype(np.int32)
                 self._active = wp.array(fluid if len(fluid) else np.zeros(1, np.int32), dtype=wp.int32, device=d)
@@ -480,7 +479,7 @@ class FluidSolver:
         """Write the bounce-back populations of ``state``'s fluid cells into the slots of the solid
         nodes they head into (``bounce_slots``), as a step would have; in place."""
         nx, ny, nz = self.model.shape
-        wp.launch(prime_bounce_slots, dim=(nz, ny, nx), inputs=[state.f, self._link_mask, *self._mask_args],
+        wp.launch(prime_bounce_slots, dim=(nz, ny, nx), inputs=[state.f, self._link_mask, *self._mask_args, self._opp],
                   device=self.device)
         state._bounce_token = self._token
 
