@@ -11,6 +11,7 @@ wp.config.log_level = wp.LOG_WARNING
 wp.init()
 from warp_lbmdem.packing import Packing
 from warp_lbmdem.kernels.collide_stream import make_step_kernel
+from warp_lbmdem.lbm import FluidSolver
 from warp_lbmdem.scene import load_scene
 from warp_lbmdem.simulation import Simulation
 
@@ -24,10 +25,11 @@ a, b = sim.fluid_state, sim._spare
 psm = sim.psm.arrays
 cells = model.cell_count
 n_fluid = int(cells - model.solid.sum())
-solver.ensure_bounce_slots(a)
-# the solver's kernel: bounce-back stored in the solid nodes' slots (entry 19); "pull" is the kernel
-# before it (the pull reads the cell's own opposite population where the link mask says solid)
-base = dataclasses.replace(model.step_config(), compact=False, bounce_slots=solver.bounce_slots)
+# "base": bounce-back stored in the solid nodes' slots (entry 19, an option since entry 21); "pull":
+# the solver's default kernel (the pull reads the cell's own opposite population where the link
+# mask says solid).  The slots of state a are primed once, as the first slotted step would.
+FluidSolver(model, bounce_slots=True).prime_bounce_slots(a)
+base = dataclasses.replace(model.step_config(), compact=False, bounce_slots=True)
 pull = dataclasses.replace(base, bounce_slots=False)
 repeats = int(os.environ.get("PROBE_REPEATS", "20" if dev.is_cuda else "2"))
 
@@ -72,9 +74,9 @@ empty = dataclasses.replace(base, periodic=(True, True, True), bc_axis=-1, bc_lo
 nopsm = dataclasses.replace(base, psm=False, fixed_grains=False)
 periodic = dict(periodic=(True, True, True), bc_axis=-1, bc_low="none", bc_high="none")
 variants = [  # most telling first: each row prints as it is timed
-    ("whole lattice, bounce slots (the default)", base, cells, {}),
+    ("whole lattice, bounce slots", base, cells, {}),
     ("fluid-cell list, bounce slots", dataclasses.replace(base, compact=True), n_act, {IDX_ACTIVE: active}),
-    ("whole lattice, pull bounce (before entry 19)", pull, cells, {}),
+    ("whole lattice, pull bounce (the default)", pull, cells, {}),
     ("fluid-cell list, pull bounce", dataclasses.replace(pull, compact=True), n_act, {IDX_ACTIVE: active}),
     ("empty box kernel, same lattice", empty, cells, {}),
     ("whole lattice, bounce slots, solid threads return after the loads",

@@ -103,7 +103,7 @@ def test_slab_launch_bit_identical(precision):
 @pytest.mark.parametrize("precision", ["fp32", "fp16", "fp64"])
 def test_bounce_slots_match_the_pulled_bounce_back(precision):
     """Fixed solids: a population heading into a solid node is stored in that node's slot, where the
-    next step's pull reads its bounce-back (FluidSolver.bounce_slots, the default) instead of the
+    next step's pull reads its bounce-back (FluidSolver(bounce_slots=True), an option) instead of the
     pull choosing the cell's own opposite population by the link mask.  Both give the fluid cells'
     populations bit for bit: a sphere, a solid slab across the periodic x boundary, walls on y,
     pressure faces on z, a body force, and a non-uniform start whose slots the first step primes.

@@ -225,8 +225,8 @@ def _step_seed(step: int) -> int:
 class FluidState:
     """Distributions and macroscopic fields; plain warp arrays.
 
-    Around fixed solids the cells inside them hold, in f, the populations their fluid neighbours
-    send into them (the bounce-back the next step reads, ``FluidSolver.bounce_slots``).  A state
+    With ``FluidSolver(bounce_slots=True)``, the cells inside fixed solids hold, in f, the
+    populations their fluid neighbours send into them (the bounce-back the next step reads).  A state
     that a step wrote has them; code that writes ``f`` of fluid cells directly between steps
     calls :meth:`mark_modified`, and the next step refills them first.
     """
@@ -297,12 +297,13 @@ class FluidSolver:
         the CPU (whose slab threads skip solid cells cheaply).
     """
 
-    # off: on an H200 the frozen default bed at 36 cells/d stepped in 0.840 ms over the list and in
-    # 0.807 ms over the lattice (docs/performance.md, log entry 13)
+    # off: the frozen default bed at 36 cells/d steps slower over the list than over the lattice
+    # (H200 0.840 against 0.807 ms; H100 0.994 against 0.774 ms; docs/performance.md, entries 13, 21)
     compact_default = False
-    # fixed solids: the populations that bounce back are stored in the solid nodes' slots, so the
-    # pull's 19 loads need not wait for the link mask (docs/performance.md, log entry 19)
-    bounce_slots_default = True
+    # off: storing the bounce-back in the solid nodes' slots (so that the pull's loads need not wait
+    # for the link mask) made the frozen bed's kernel slower on an H100, 1.000 against 0.774 ms
+    # (docs/performance.md, entries 19, 21); kept as an option, bit-identical to the pull
+    bounce_slots_default = False
 
     def __init__(self, model: FluidModel, threads=None, compact=None, bounce_slots=None):
         self.model = model
