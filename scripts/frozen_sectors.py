@@ -7,7 +7,10 @@ its sectors drags the solid cells' bytes beside it along.  Counts, per step and 
   warp shares with its neighbour until that neighbour has read it);
   per warp: the sectors each warp's 19 loads and 19 stores touch, summed (no reuse between warps),
   for the launch over the fluid-cell list (32 consecutive fluid cells a warp) and over the lattice
-  (32 consecutive cells a warp, the solid ones idle).
+  (32 consecutive cells a warp, the solid ones idle);
+  compacted storage (a candidate for issue 4, not implemented): only the fluid cells' populations
+  stored, in lattice order (a fluid cell's column is its rank among the fluid cells), one thread
+  per fluid cell.
 usage: python scripts/frozen_sectors.py [cells_per_diameter]"""
 import os, sys, time
 import numpy as np
@@ -73,4 +76,11 @@ for prec, b in per.items():
             bs += len(np.unique(key))
         line += (f"; bounce slots: {bs * 32 / 1e9:.3f} GB ({bs * 32 / useful:.2f}x, {extra / 1e6:.2f} M bounce "
                  f"stores)")
+    rank = np.full(n, -1, dtype=np.int64)
+    rank[fluid] = np.arange(len(fluid))
+    warp = np.arange(len(fluid)) // 32
+    comp = [(row, rank[col]) for row, col in pull]
+    own = [(np.full(len(fluid), q), rank[fluid]) for q in range(Q)]
+    cs = (warp_sectors(warp, comp, cps) + warp_sectors(warp, own, cps)) * 32
+    line += f"\n  compacted storage (fluid cells only), pulled bounce: per-warp sectors {cs / 1e9:.3f} GB ({cs / useful:.2f}x)"
     print(line + " per step")
