@@ -59,6 +59,10 @@ def warp_sectors(warp, rows_cols, cps):
     return total
 
 
+rank = np.full(n, -1, dtype=np.int64)
+rank[fluid] = np.arange(len(fluid))
+compacted = [(row, rank[col]) for row, col in pull]  # the pulled addresses in fluid-only storage
+
 for prec, b in per.items():
     cps = 32 // b  # cells per sector
     useful = 2 * Q * len(fluid) * b
@@ -76,11 +80,9 @@ for prec, b in per.items():
             bs += len(np.unique(key))
         line += (f"; bounce slots: {bs * 32 / 1e9:.3f} GB ({bs * 32 / useful:.2f}x, {extra / 1e6:.2f} M bounce "
                  f"stores)")
-    rank = np.full(n, -1, dtype=np.int64)
-    rank[fluid] = np.arange(len(fluid))
+    # a fluid cell's column is its rank among the fluid cells (a pull's column is always a fluid cell)
     warp = np.arange(len(fluid)) // 32
-    comp = [(row, rank[col]) for row, col in pull]
-    own = [(np.full(len(fluid), q), rank[fluid]) for q in range(Q)]
-    cs = (warp_sectors(warp, comp, cps) + warp_sectors(warp, own, cps)) * 32
+    own = [(np.full(len(fluid), q), np.arange(len(fluid))) for q in range(Q)]
+    cs = (warp_sectors(warp, compacted, cps) + warp_sectors(warp, own, cps)) * 32
     line += f"\n  compacted storage (fluid cells only), pulled bounce: per-warp sectors {cs / 1e9:.3f} GB ({cs / useful:.2f}x)"
     print(line + " per step")

@@ -11,7 +11,6 @@ wp.config.log_level = wp.LOG_WARNING
 wp.init()
 from warp_lbmdem.packing import Packing
 from warp_lbmdem.kernels.collide_stream import make_step_kernel
-from warp_lbmdem.lbm import FluidSolver
 from warp_lbmdem.scene import load_scene
 from warp_lbmdem.simulation import Simulation
 
@@ -28,7 +27,7 @@ n_fluid = int(cells - model.solid.sum())
 # "base": bounce-back stored in the solid nodes' slots (entry 19, an option since entry 21); "pull":
 # the solver's default kernel (the pull reads the cell's own opposite population where the link
 # mask says solid).  The slots of state a are primed once, as the first slotted step would.
-FluidSolver(model, bounce_slots=True).prime_bounce_slots(a)
+solver.prime_bounce_slots(a)
 base = dataclasses.replace(model.step_config(), compact=False, bounce_slots=True)
 pull = dataclasses.replace(base, bounce_slots=False)
 repeats = int(os.environ.get("PROBE_REPEATS", "20" if dev.is_cuda else "2"))
