@@ -132,6 +132,10 @@ class StepConfig:
     # opposite direction, which is where the next step's pull reads the bounce-back from (cells
     # inside grains are never updated); the pull's addresses then do not wait on the mask
     bounce_slots: bool = False
+    # with mask: f holds the fluid cells only, column r the r-th fluid cell in lattice order
+    # (FluidLayout); thread r takes column r, and a pulled node's column comes from the per-row
+    # fluid bitmask and word prefix counts (rank = prefix + popc), which also say that it is solid
+    fluid_storage: bool = False
 
     @property
     def storage_dtype(self):
@@ -180,14 +184,15 @@ def make_step_kernel(cfg: StepConfig):
     # a per-cell field, instead of its entry's four grain slots (eight loads behind a dependent one)
     CELL_EPS = FIXED and not EXCHANGE
     MASK = cfg.mask and SOLID and not MOVING
-    COMPACT = cfg.compact and MASK and not cfg.macro
+    FS = cfg.fluid_storage and MASK
+    COMPACT = cfg.compact and MASK and not cfg.macro and not FS
     # fp16 without partially saturated cells works on the stored (scaled) populations: the moments
     # are unscaled once per cell and the equilibria scaled, so no population is multiplied on its
     # way in or out.  Elsewhere (PSM, moving grains) each population is unscaled on load.
     RAW = FP16 and not PSM
     UNSCALE = FP16 and not RAW
     FLAT = cfg.flat_index
-    BSLOT = cfg.bounce_slots and MASK
+    BSLOT = cfg.bounce_slots and MASK and not FS
     SOLID_WRITE = cfg.solid_write and MASK and not COMPACT and not BSLOT
     # the lattice launch's solid threads test the mask only after the pull (their loads wasted, no
     # load waits on another)
@@ -354,6 +359,8 @@ def make_step_kernel(cfg: StepConfig):
         inv_nx: float,
         inv_nxy: float,
         cell_eps: wp.array(dtype=wp.float32),
+        row_words: wp.array(dtype=wp.uint64),
+        words_per_row: int,
     ):
         t = wp.tid()
         cell = t + cell0
@@ -363,6 +370,14 @@ def make_step_kernel(cfg: StepConfig):
             cell = active[t]
         nxy = nx * ny
         n_cells = nxy * nz
+        # this cell's column of f, and f's column count (fluid storage: the cell's rank among the
+        # fluid cells, cell0 offsetting a CPU slab of ranks)
+        me = cell
+        n_cols = n_cells
+        if wp.static(FS):
+            me = t + cell0
+            cell = active[me]
+            n_cols = f_in.shape[1]
         z = div_small(cell, nxy, inv_nxy)
         rem = cell - z * nxy
         y = div_small(rem, nx, inv_nx)
@@ -371,7 +386,7 @@ def make_step_kernel(cfg: StepConfig):
         lm = wp.uint32(0)
         if wp.static(COMPACT):
             lm = link_mask[cell]
-        if wp.static(MASK and not COMPACT):
+        if wp.static(MASK and not COMPACT and not FS):
             # bit 0: the cell is solid; bit q: the link to the node it pulls direction q from is solid
             lm = link_mask[cell]
             if (lm & wp.uint32(1)) != wp.uint32(0) and not wp.static(LATE_EXIT):
@@ -498,7 +513,34 @@ def make_step_kernel(cfg: StepConfig):
                 # one load from a selected address, no branch: the thread's 19 loads do not wait on
                 # its neighbour flags (a bounce reads the opposite population of this cell; an
                 # unknown Zou-He population is rebuilt below, and reads this cell meanwhile)
-                if wp.static(SOLID and q != 0):
+                nbr = cell
+                if wp.static(FS):
+                    nbr = me
+                if wp.static(FS and q != 0):
+                    # the pulled node's column: its rank among the fluid cells, from its row's
+                    # fluid bitmask word and the fluid cells before that word; a clear bit is a
+                    # solid node (bounce-back).  Outside a non-periodic axis the clamped
+                    # coordinates give a word that is read and dropped.
+                    cx = sx
+                    cy = sy
+                    cz = sz
+                    outside = False
+                    if wp.static(not PX and E[q][0] != 0):
+                        cx = wp.max(sx, 0)
+                        outside = outside or sx < 0
+                    if wp.static(not PY and E[q][1] != 0):
+                        cy = wp.max(sy, 0)
+                        outside = outside or sy < 0
+                    if wp.static(not PZ and E[q][2] != 0):
+                        cz = wp.max(sz, 0)
+                        outside = outside or sz < 0
+                    # one 8-byte load: the word's fluid bits (low half) and the fluid cells before it
+                    word = row_words[(cz * ny + cy) * words_per_row + (cx >> 5)]
+                    mw = wp.uint32(word & wp.uint64(0xFFFFFFFF))
+                    bit = wp.uint32(1) << wp.uint32(cx & 31)
+                    bounce = bounce or ((mw & bit) == wp.uint32(0) and not outside)
+                    nbr = wp.int32(word >> wp.uint64(32)) + wp.bit_count(mw & (bit - wp.uint32(1)))
+                if wp.static(SOLID and q != 0 and not FS):
                     if wp.static(MASK):
                         if wp.static(BSLOT):
                             solid_b = (lm & wp.uint32(wp.static(1 << q))) != wp.uint32(0)
@@ -507,32 +549,32 @@ def make_step_kernel(cfg: StepConfig):
                     else:
                         if not bounce and not unknown:
                             bounce = flags[(sz * ny + sy) * nx + sx] != wp.uint8(0)
-                nbr = cell
-                if wp.static(_src(q, 0) == -1):
-                    nbr = nbr + ox_m
-                if wp.static(_src(q, 0) == 1):
-                    nbr = nbr + ox_p
-                if wp.static(_src(q, 1) == -1):
-                    nbr = nbr + oy_m
-                if wp.static(_src(q, 1) == 1):
-                    nbr = nbr + oy_p
-                if wp.static(_src(q, 2) == -1):
-                    nbr = nbr + oz_m
-                if wp.static(_src(q, 2) == 1):
-                    nbr = nbr + oz_p
+                if wp.static(not FS):
+                    if wp.static(_src(q, 0) == -1):
+                        nbr = nbr + ox_m
+                    if wp.static(_src(q, 0) == 1):
+                        nbr = nbr + ox_p
+                    if wp.static(_src(q, 1) == -1):
+                        nbr = nbr + oy_m
+                    if wp.static(_src(q, 1) == 1):
+                        nbr = nbr + oy_p
+                    if wp.static(_src(q, 2) == -1):
+                        nbr = nbr + oz_m
+                    if wp.static(_src(q, 2) == 1):
+                        nbr = nbr + oz_p
                 v = C(0.0)
                 if wp.static(FLAT):
                     # one 32-bit index per load (a 2-D index costs two 64-bit products and adds)
-                    idx = wp.static(q) * n_cells + nbr
+                    idx = wp.static(q) * n_cols + nbr
                     if wp.static(outside_bc(q) or outside_wall(q) or (SOLID and q != 0 and not BSLOT)):
-                        idx = wp.where(bounce or unknown, wp.static(OPP[q]) * n_cells + cell, idx)
+                        idx = wp.where(bounce or unknown, wp.static(OPP[q]) * n_cols + me, idx)
                     v = C(load_flat(f_in, idx))
                 else:
                     row = wp.static(q)
                     col = nbr
                     if wp.static(outside_bc(q) or outside_wall(q) or (SOLID and q != 0 and not BSLOT)):
                         row = wp.where(bounce, wp.static(OPP[q]), wp.static(q))
-                        col = wp.where(bounce or unknown, cell, nbr)
+                        col = wp.where(bounce or unknown, me, nbr)
                     v = C(f_in[row, wp.max(col, 0)])
                 if wp.static(UNSCALE):
                     v = v * C(wp.static(INV_SCALE))
@@ -635,7 +677,7 @@ def make_step_kernel(cfg: StepConfig):
         up_slot2 = V3()
         up_slot3 = V3()
         if wp.static(CELL_EPS):
-            eps_total = wp.min(C(cell_eps[cell]), C(1.0))
+            eps_total = wp.min(C(cell_eps[me]), C(1.0))  # (fluid storage: ε per column)
             if eps_total > C(0.0):
                 entry = 0  # marks a partially saturated cell (no slot is read or written)
                 if wp.static(NT):
@@ -913,7 +955,7 @@ def make_step_kernel(cfg: StepConfig):
                 sv = S(wp.cast(b, wp.float32))
             else:
                 sv = S(out[q] * C(wp.static(SCALE if (FP16 and not RAW) else 1.0)))
-            store_pop(f_out, q, cell, n_cells, sv)
+            store_pop(f_out, q, me, n_cols, sv)
             if wp.static(BSLOT and q != 0):
                 # population q heads into the solid node cell + e_q: the next step's pull of
                 # direction opp(q) there reads it back (halfway bounce-back, no mask before the loads)

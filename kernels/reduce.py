@@ -70,3 +70,10 @@ def advance_seed(seed: wp.array(dtype=wp.int32)):
     step = wp.int64(seed[0]) + wp.int64(1)
     seed[0] = wp.int32(step)
     seed[1] = wp.int32((step * wp.int64(2654435761)) % wp.int64(2147483647))
+
+
+@wp.kernel(enable_backward=False)
+def gather_float(src: wp.array(dtype=wp.float32), index: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.float32)):
+    """out[i] = src[index[i]] (a lattice field at the fluid cells of a FluidLayout)."""
+    i = wp.tid()
+    out[i] = src[index[i]]

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU session stages, run after the warp wheel is installed in ~/site (docs/performance.md, "GPU session").
 # usage: bash scripts/gpu_session.sh STAGE...
-#   next info lbm graphs dem coupled frozen fluidization perf core experiments probe frozen_old frozen_base all
+#   next info lbm graphs dem coupled frozen storage fluidization perf core experiments probe frozen_old frozen_base all
 #   validate quick
 # A packing made on the CPU (gpu_inputs/default_packing.npz, carried) spares the GPU the packing run.
 # Each stage logs under $OUT and has its own timeout, so a slow stage cannot cost the others' results.
@@ -65,6 +65,12 @@ PY
             timeout 60 $L bench lbm --size 256 --steps 40 --precision $p --device cuda:0 --json 2>>"$OUT/core.err" \
               | tee -a "$OUT/core.json"
           done ;;
+    storage) # entry 23: the frozen bed at 36 cells/d with every lattice cell stored and with the
+             # fluid cells only (one row each, the same packing and empty box), then both storages'
+             # populations compared bit for bit after the same steps on this device
+             timeout ${STORAGE_S:-200} $L bench coupled --bed frozen --cells-per-diameter ${FROZEN_CPD:-36} \
+               --storage lattice,fluid --device cuda:0 --json $PK 2>>"$OUT/storage.err" | tee "$OUT/storage.json"
+             timeout 120 python3 scripts/gpu_fluid_storage.py cuda:0 2>>"$OUT/storage.err" | tee "$OUT/storage_check.txt" ;;
     probe) timeout ${PROBE_S:-300} python3 scripts/gpu_frozen_probe.py ${FROZEN_CPD:-36} cuda:0 2>&1 | grep '^{' \
              | tee "$OUT/frozen_probe.txt" ;;
     experiments) timeout ${EXP_S:-120} python3 scripts/gpu_experiments.py 256 2>&1 | grep '^{' | tee "$OUT/experiments.txt" ;;

@@ -38,6 +38,10 @@ VARIANTS = {
                                      bounce_slots=True, late_exit=True),
     "frozen_slots_64regs": dict(BED, solid=True, psm=True, fixed_grains=True, exchange=False, mask=True,
                                 compact=True, bounce_slots=True, max_registers=64),
+    "frozen_fluid_storage": dict(BED, solid=True, psm=True, fixed_grains=True, exchange=False, mask=True,
+                                 fluid_storage=True),
+    "frozen_fluid_storage_fp16": dict(BED, solid=True, psm=True, fixed_grains=True, exchange=False, mask=True,
+                                      fluid_storage=True, precision="fp16"),
     "moving": dict(BED, psm=True, moving_solid=True),
     "frozen_64regs": dict(BED, solid=True, psm=True, fixed_grains=True, exchange=False, mask=True, max_registers=64),
 }

@@ -327,6 +327,51 @@ def test_partially_saturated_list_overflow_is_an_error():
         psm.update(wp.array([[8.0, 8.0, 8.0]], dtype=wp.vec3, device=d), z, z, wp.array([3.0], dtype=float, device=d))
 
 
+def test_fluid_storage_with_grains_at_rest_matches_the_lattice_storage():
+    """FluidModel(storage="fluid") around grains at rest: partially saturated cells of two grains,
+    fully covered bounce-back cells and pressure faces give the lattice storage's fluid populations
+    and momentum exchange bit for bit, with the exchange (ε from the grain slots) and without it
+    (the frozen bed: ε per column, gathered from the coupling's per-cell field).  When the coupling
+    re-voxelises (grains moved between steps), the solver gathers ε again."""
+    from warp_lbmdem.coupling import PsmLattice
+    from warp_lbmdem.flows import FULLY_COVERED
+    from warp_lbmdem.lbm import FluidModel, FluidSolver
+
+    def run(storage, exchange, move=False):
+        model = FluidModel(shape=(14, 12, 16), tau=0.7, psm=True, fixed_grains=True, psm_exchange=exchange,
+                           periodic=(True, True, False), bc_axis=2, bc_low="pressure", bc_high="pressure",
+                           rho_low=1.002, rho_high=0.998, storage=storage, device="cpu")
+        psm = PsmLattice(model, 2, dx=1.0, dt=1.0, max_radius_m=3.6)
+        zero = wp.zeros(2, dtype=wp.vec3, device="cpu")
+        radii = wp.array([3.6, 3.1], dtype=float, device="cpu")
+        psm.update(wp.array([[4.0, 6.0, 6.5], [11.0, 5.0, 10.0]], dtype=wp.vec3, device="cpu"), zero, zero, radii)
+        model.set_solid(psm.solid_fraction() >= FULLY_COVERED)
+        solver = FluidSolver(model, threads=2)
+        a, b = model.state(), model.state()
+        for i in range(30):
+            if move and i == 15:  # new ε under the same solid flags
+                psm.update(wp.array([[4.3, 6.0, 6.5], [11.0, 5.2, 10.0]], dtype=wp.vec3, device="cpu"), zero, zero,
+                           radii)
+            solver.step(a, b, macro=(i % 10 == 9), psm=psm.arrays)
+            a, b = b, a
+        solver.close()
+        return a, psm.arrays.psm_exchange.numpy().copy(), ~model.solid.reshape(-1)
+
+    for exchange in (True, False):
+        lat, x_l, fluid = run("lattice", exchange)
+        flu, x_f, _ = run("fluid", exchange)
+        assert flu.f.shape[1] == fluid.sum() < fluid.size
+        assert np.abs(lat.f.numpy()[:, fluid]).max() > 1e-4  # the flow is not at rest
+        np.testing.assert_array_equal(flu.f.numpy(), lat.f.numpy()[:, fluid])
+        np.testing.assert_array_equal(flu.u.numpy(), lat.u.numpy())
+        np.testing.assert_array_equal(x_f, x_l)
+        assert (np.abs(x_l).max() > 0.0) == exchange
+    lat, _, fluid = run("lattice", False, move=True)
+    flu, _, _ = run("fluid", False, move=True)
+    np.testing.assert_array_equal(flu.f.numpy(), lat.f.numpy()[:, fluid])
+    assert not np.array_equal(flu.f.numpy(), run("fluid", False)[0].f.numpy())
+
+
 def test_fluid_cell_list_launch_matches_the_lattice_launch():
     """FluidSolver(compact=True) launches over the fluid cells only (the CUDA default for fixed
     solids); its populations and exchange equal the whole-lattice launch's bit for bit, here with

@@ -144,6 +144,82 @@ def test_bounce_slots_match_the_pulled_bounce_back(precision):
     assert not np.array_equal(run(True, poke="unmarked")[1], run(False, poke="unmarked")[1])
 
 
+@pytest.mark.parametrize("precision", ["fp32", "fp16", "fp64"])
+def test_fluid_storage_matches_the_lattice_storage(precision):
+    """FluidModel(storage="fluid") keeps the populations of the fluid cells only (FluidLayout: column
+    r = the r-th fluid cell), finding each pulled node's column from per-row bitmask words.  Over
+    a sphere, a solid slab across the periodic x boundary, walls on y, pressure faces on z, a body
+    force and a non-uniform start, it gives the lattice storage's populations, ρ, u and totals bit
+    for bit, with one CPU slab or three; its f has only the fluid columns; f_lattice/set_f_lattice
+    round-trip, and f_numpy reads the rest equilibrium in solid cells."""
+    n = 10
+    solid = flows.sphere_mask(n, 3.0)
+    solid[2:5, :, 0] = True  # (z, y, x): solid cells on x = 0 beside x = n - 1 through the periodic wrap
+    solid[7, 3, 4:9] = True  # a lone solid run inside a row
+    fluid = ~solid.reshape(-1)
+    rng = np.random.default_rng(5)
+    u0 = rng.uniform(-0.01, 0.01, size=(n, n, n, 3))
+
+    def run(storage, threads):
+        m = FluidModel(shape=(n, n, n), tau=0.9, precision=precision, solid=solid, periodic=(True, False, False),
+                       bc_axis=2, bc_low="pressure", bc_high="pressure", rho_low=1.003, rho_high=0.997,
+                       body_force=(1e-5, 0, 0), device="cpu", storage=storage)
+        s = FluidSolver(m, threads=threads)
+        a, b = m.state(u=u0), m.state()
+        for i in range(20):
+            s.step(a, b, macro=(i == 19))
+            a, b = b, a
+        s.close()
+        return m, a, s.totals(a)
+
+    m_l, lat, tot_l = run("lattice", 2)
+    assert np.abs(lat.f.numpy()[:, fluid]).max() > 1e-4  # the flow is not at rest
+    for threads in (1, 3):
+        m_f, flu, tot_f = run("fluid", threads)
+        assert flu.f.shape == (19, int(fluid.sum()))
+        np.testing.assert_array_equal(flu.f.numpy(), lat.f.numpy()[:, fluid])
+        np.testing.assert_array_equal(flu.rho.numpy(), lat.rho.numpy())
+        np.testing.assert_array_equal(flu.u.numpy(), lat.u.numpy())
+        assert tot_f[0] == tot_l[0] and np.array_equal(tot_f[1], tot_l[1])
+    dense = flu.f_lattice()
+    np.testing.assert_array_equal(dense[:, fluid], lat.f.numpy()[:, fluid])
+    assert not dense[:, ~fluid].any()
+    np.testing.assert_allclose(flu.f_numpy().reshape(19, -1)[:, ~fluid],
+                               np.broadcast_to(np.asarray(lbm.W)[:, None], (19, int((~fluid).sum()))))
+    other = m_f.state()
+    other.set_f_lattice(lat.f.numpy())
+    np.testing.assert_array_equal(other.f.numpy(), flu.f.numpy())
+
+
+def test_fluid_layout_columns_and_bad_storage():
+    """The layout's row words give each fluid cell its column (rank in lattice order) and say which
+    cells are solid, on a row longer than one 32-bit word; a model without fixed solids, or with
+    moving ones, has no fluid storage."""
+    from warp_lbmdem.errors import SceneError
+
+    rng = np.random.default_rng(1)
+    solid = rng.random((3, 4, 70)) < 0.4
+    lay = lbm.FluidLayout(solid, "cpu")
+    assert lay.words == 3 and lay.count == int((~solid).sum())
+    words = lay.row_words.numpy()
+    flat = solid.reshape(-1)
+    ranks = np.cumsum(~flat) - 1
+    for cell in rng.integers(0, solid.size, size=300):
+        z, y, x = np.unravel_index(cell, solid.shape)
+        w = int(words[(z * 4 + y) * 3 + x // 32])
+        mask, prefix = w & 0xFFFFFFFF, w >> 32
+        assert bool(mask >> (x % 32) & 1) == (not flat[cell])
+        if not flat[cell]:
+            assert prefix + bin(mask & ((1 << (x % 32)) - 1)).count("1") == ranks[cell]
+            assert lay.cells_numpy[ranks[cell]] == cell
+    with pytest.raises(SceneError, match="fixed solid flags"):
+        FluidSolver(FluidModel(shape=(8, 8, 8), storage="fluid", device="cpu"))
+    with pytest.raises(SceneError, match="moving_solids"):
+        FluidModel(shape=(8, 8, 8), storage="fluid", psm=True, moving_solids=True, device="cpu")
+    with pytest.raises(SceneError, match="storage must be one of"):
+        FluidModel(shape=(8, 8, 8), storage="sparse", device="cpu")
+
+
 @pytest.mark.parametrize("precision", ["fp32", "fp16"])
 def test_flat_index_matches_the_2d_index(monkeypatch, precision):
     """Lattices of 2^31 / 19 cells or more address populations through Warp's 2-D index

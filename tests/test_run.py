@@ -109,6 +109,15 @@ def test_resume_reaches_same_k(default_run, tmp_path):
     assert resumed.extra["resumed_from_step"] == 200
     assert resumed.steps == full.steps == 400
     assert resumed.k_m_s == pytest.approx(full.k_m_s, rel=1e-6)
+    # the checkpoint holds every lattice cell: the run resumes with the fluid cells stored only
+    # (fluid.storage = "fluid"), whose steps are the lattice storage's bit for bit
+    (part / ".incomplete").write_text("")
+    for ck in sorted((part / "checkpoints").glob("step_*.npz"))[1:]:
+        ck.unlink()  # back to the step-200 checkpoint
+    fluid = load_scene("default", overrides=overrides + ["fluid.storage=fluid"])
+    resumed2, _ = run_scene(fluid, part, resume=True, progress=False, packing=packing)
+    assert resumed2.extra["resumed_from_step"] == 200
+    assert resumed2.k_m_s == full.k_m_s
 
 
 def test_python_api_user_kernel_between_steps(default_run):

@@ -138,6 +138,10 @@ def test_d50_from_sieve_curve():
         ("[scene]\nkind = 'sphere_array'\n", "particles.solid_fraction", "required"),
         ("[scene]\nkind = 'settling_sphere'\n[particles]\nradius_m = 1e-3\n", "domain.size_m", "required"),
         ("[scene]\nkind = 'fluidization'\n[flow]\ndirection = 'backward'\n", "flow.direction", "upward"),
+        ("[fluid]\nstorage = 'fluid'\n[particles]\nfrozen = false\n", "fluid.storage", "grains that do not move"),
+        ("[scene]\nkind = 'poiseuille'\n[domain]\nsize_m = [1e-3, 1e-3, 1e-3]\n[fluid]\nstorage = 'fluid'\n",
+         "fluid.storage", "scene.kind = 'poiseuille'"),
+        ("[fluid]\nstorage = 'sparse'\n", "fluid.storage", "must be one of 'auto', 'lattice', 'fluid'"),
         ("fluid = 3\n", "fluid", "must be a table"),
     ],
 )

@@ -171,7 +171,8 @@ def _timed_steps(sim, steps):
     return float(np.median(times)), replays, {k: v / n_split for k, v in timers.items()}
 
 
-def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, viscosity=5e-5, bed="both"):
+def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, viscosity=5e-5, bed="both",
+                  storage="auto"):
     """Packed bed (the default scene's 300-grain sand, n = 0.40): two rows.
 
     frozen: fluid-only path around a frozen bed — fluid-cell updates per second (cells wholly
@@ -180,9 +181,15 @@ def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, vis
     voxelise, fluid, forces and DEM sub-steps.  The fluid viscosity is raised (``viscosity``)
     so that the moving bed runs at the physical head without gradient scaling.
     ``bed``: "both", "frozen" or "moving" (which rows to run).
+    ``storage``: the frozen bed's ``fluid.storage`` ("auto", "lattice", "fluid"), or several joined by
+    commas, one frozen row each on the same packing and empty box.
     """
     if bed not in ("both", "frozen", "moving"):
         raise ValueError(f"bench coupled: bed must be 'both', 'frozen' or 'moving', got {bed!r}")
+    storages = [x.strip() for x in str(storage).split(",") if x.strip()]
+    for x in storages:
+        if x not in ("auto", "lattice", "fluid"):
+            raise ValueError(f"bench coupled: storage must be 'auto', 'lattice' or 'fluid' (or a comma list), got {x!r}")
     from .packing import Packing
     from .scene import load_scene
 
@@ -192,8 +199,12 @@ def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, vis
     common = [f"domain.cells_per_diameter={cells_per_diameter}", f"fluid.kinematic_viscosity_m2_s={viscosity}"]
     rows = []
     if bed != "moving":
-        rows.append(_bench_frozen(load_scene("default", overrides=common), device, packing, steps))
-        packing = packing or rows[-1].pop("_packing")
+        empty = None
+        for x in storages:
+            rows.append(_bench_frozen(load_scene("default", overrides=common + [f"fluid.storage={x}"]), device,
+                                      packing, steps, empty))
+            packing = packing or rows[-1]["_packing"]
+            empty = rows[-1]["empty_box_mlups"]
     if bed != "frozen":
         rows.append(_bench_moving(load_scene("default", overrides=common + ["particles.frozen=false"]), device,
                                   packing, steps))
@@ -202,20 +213,23 @@ def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, vis
     return rows
 
 
-def _bench_frozen(scene, device, packing, steps):
+def _bench_frozen(scene, device, packing, steps, empty_mlups=None):
     from .simulation import Simulation
 
     sim = Simulation(scene, device=device, packing=packing)
     packing = sim.packing
     t, replays, _ = _timed_steps(sim, steps)
-    cells = sim.fluid_model.cell_count
-    fluid_cells = int(cells - sim.fluid_model.solid.sum())
-    empty = bench_lbm(size=int(round(cells ** (1 / 3))), steps=steps, device=device)
+    m = sim.fluid_model
+    cells = m.cell_count
+    fluid_cells = int(cells - m.solid.sum())
+    if empty_mlups is None:
+        empty_mlups = bench_lbm(size=int(round(cells ** (1 / 3))), steps=steps, device=device)["mlups"]
     return {"benchmark": "coupled_frozen", "device": device.alias, "device_name": device.name,
             "lattice": list(sim.shape), "cells": cells, "fluid_cells": fluid_cells, "grains": len(packing.radii),
+            "storage": m.storage, "f_bytes_per_state": int(sim.fluid_state.f.capacity),
             "seconds_per_step": t, "fluid_mlups": fluid_cells / t / 1e6, "lattice_mlups": cells / t / 1e6,
-            "empty_box_mlups": empty["mlups"], "fraction_of_empty_box": cells / t / 1e6 / empty["mlups"],
-            "fluid_fraction_of_empty_box": fluid_cells / t / 1e6 / empty["mlups"],
+            "empty_box_mlups": empty_mlups, "fraction_of_empty_box": cells / t / 1e6 / empty_mlups,
+            "fluid_fraction_of_empty_box": fluid_cells / t / 1e6 / empty_mlups,
             "psm_cells": sim.psm.entries_used(), "fluid_cell_list": sim.fluid_solver.compact,
             **kernel_resources(sim.fluid_solver), "graph_replays": replays,
             "_packing": packing}

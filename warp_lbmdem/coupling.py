@@ -116,6 +116,7 @@ class PsmLattice:
                       outputs=[self.model.flags], device=d)
         if self.model.fixed_grains:  # the per-cell ε a frozen bed's step reads
             self._fill_solid_fraction(a.cell_eps)
+            a.epoch += 1
         if wp.get_device(d).is_capturing:
             wp.launch(_count_event, dim=1, inputs=[self._device_voxelisations], device=d)
         else:

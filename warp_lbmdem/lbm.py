@@ -28,12 +28,13 @@ from .kernels.collide_stream import (PSM_SLOTS, StepConfig, build_link_mask, mak
 from .kernels.lattice import CS2, E, OPP, Q, W
 from .units import check_tau, omega_minus_from_lambda
 
-__all__ = ["FluidModel", "FluidState", "FluidSolver", "PsmCoupling", "equilibrium", "U_MAX_GUARD"]
+__all__ = ["FluidModel", "FluidState", "FluidSolver", "FluidLayout", "PsmCoupling", "equilibrium", "U_MAX_GUARD"]
 
 wp.set_module_options({"max_unroll": 32, "enable_backward": False}, collide_stream)
 wp.set_module_options({"enable_backward": False}, reduce)
 
 PRECISIONS = ("fp16", "fp32", "fp64")
+STORAGES = ("lattice", "fluid")
 COLLISIONS = ("bgk", "trt")
 U_MAX_GUARD = 0.3 * math.sqrt(CS2)  # |u| in lattice units where the guard stops a run (Ma 0.3)
 
@@ -54,6 +55,63 @@ def equilibrium(rho, u):
 
 def _compute_dtype(precision):
     return wp.float64 if precision == "fp64" else wp.float32
+
+
+class FluidLayout:
+    """Where the fluid cells' populations live with ``FluidModel(storage="fluid")``.
+
+    Column r of f holds the r-th fluid (not solid) cell in lattice order, ``cells[r]`` its lattice
+    index, so the solid cells of a frozen bed take no memory and share no memory sector with a
+    fluid cell.  The step finds a pulled node's column from two tables per x-row of the lattice
+    (rows = ny·nz, ``words`` = ceil(nx / 32) words a row), one 64-bit word each in ``row_words``: the
+    low half ``mask`` has bit x % 32 of word x // 32 set where the cell is fluid, the high half
+    ``prefix`` counts the fluid cells of the lattice before that word: column = prefix +
+    popc(mask & (bit − 1)); a clear bit is a solid node.  8 bytes per 32 cells (3.4 MB at
+    36 cells/d: cache resident on a GPU); one load per pulled node.
+    """
+
+    def __init__(self, solid, device):
+        solid = np.asarray(solid, dtype=bool)
+        nz, ny, nx = solid.shape
+        fluid = ~solid.reshape(nz * ny, nx)
+        self.cells_numpy = np.flatnonzero(fluid.reshape(-1)).astype(np.int32)
+        self.count = int(len(self.cells_numpy))
+        self.cell_count = int(solid.size)
+        self.words = (nx + 31) // 32
+        padded = np.zeros((nz * ny, self.words * 32), dtype=bool)
+        padded[:, :nx] = fluid
+        mask = np.packbits(padded, axis=1, bitorder="little").view("<u4").reshape(-1)
+        counts = padded.reshape(nz * ny * self.words, 32).sum(axis=1)
+        prefix = np.zeros(len(mask), dtype=np.int64)
+        np.cumsum(counts[:-1], out=prefix[1:])
+        self.cells = wp.array(self.cells_numpy if self.count else np.zeros(1, np.int32), dtype=wp.int32,
+                              device=device)
+        if prefix[-1] + counts[-1] >= 2**31:
+            raise SceneError(f"storage='fluid' indexes at most 2^31 - 1 fluid cells, got {self.count}")
+        self.mask_numpy = mask.astype(np.uint32)
+        self.prefix_numpy = prefix.astype(np.int32)
+        self.row_words = wp.array(self.mask_numpy.astype(np.uint64) | (prefix.astype(np.uint64) << np.uint64(32)),
+                                  dtype=wp.uint64, device=device)
+
+    @property
+    def columns(self) -> int:
+        """Columns of f (at least 1, so that a lattice with no fluid cell still has arrays)."""
+        return max(self.count, 1)
+
+    def gather(self, dense):
+        """(..., cells) lattice-ordered values → (..., columns) of the fluid cells."""
+        dense = np.asarray(dense)
+        out = dense[..., self.cells_numpy]
+        if self.count == 0:
+            out = np.zeros(dense.shape[:-1] + (1,), dtype=dense.dtype)
+        return out
+
+    def scatter(self, compact, fill=0):
+        """(..., columns) of the fluid cells → (..., cells) lattice order, ``fill`` at solid cells."""
+        compact = np.asarray(compact)
+        out = np.full(compact.shape[:-1] + (self.cell_count,), fill, dtype=compact.dtype)
+        out[..., self.cells_numpy] = compact[..., :self.count]
+        return out
 
 
 @dataclass
@@ -91,6 +149,8 @@ class FluidModel:
     moving_solids: bool = False  # cells wholly inside moving grains become moving bounce-back nodes
     fixed_grains: bool = False  # the partially saturated cells' grains never move (U_p = 0): a lighter kernel
     psm_exchange: bool = True  # write the momentum exchange (False: no hydrodynamic forces are read)
+    # "fluid": f holds only the fluid cells of fixed solid flags (FluidLayout; a frozen bed)
+    storage: str = "lattice"
     device: object = None
     flags: wp.array = field(init=False, repr=False)
 
@@ -107,6 +167,11 @@ class FluidModel:
             raise SceneError(f"psm_weighting must be 'nt' or 'epsilon', got {self.psm_weighting!r}")
         if self.psm_omega not in ("source", "particle"):
             raise SceneError(f"psm_omega must be 'source' or 'particle', got {self.psm_omega!r}")
+        if self.storage not in STORAGES:
+            raise SceneError(f"storage must be one of {STORAGES}, got {self.storage!r}")
+        if self.storage == "fluid" and self.moving_solids:
+            raise SceneError("storage='fluid' needs fixed solid flags; moving_solids change them every step")
+        self._layout = None
         self.periodic = tuple(bool(p) for p in self.periodic)
         if self.bc_axis not in (-1, 0, 1, 2):
             raise SceneError(f"bc_axis must be -1, 0, 1 or 2, got {self.bc_axis!r}")
@@ -148,6 +213,28 @@ class FluidModel:
             raise SceneError(f"solid flags must have shape (nz, ny, nx) = {(nz, ny, nx)}, got {solid.shape}")
         self.solid = solid
         self.flags = wp.array(solid.reshape(-1).astype(np.uint8), dtype=wp.uint8, device=self.device)
+        self._layout = None
+
+    @property
+    def fluid_storage(self) -> bool:
+        return self.storage == "fluid"
+
+    @property
+    def layout(self) -> FluidLayout:
+        """The fluid-cells-only layout of f (``storage="fluid"``), built from the solid flags."""
+        if not self.fluid_storage:
+            raise SceneError("this fluid model stores every lattice cell (storage='lattice'): it has no FluidLayout")
+        if self.solid is None:
+            raise SceneError("storage='fluid' needs the fixed solid flags (solid= or set_solid) before a state "
+                             "or solver is built")
+        if self._layout is None:
+            self._layout = FluidLayout(self.solid, self.device)
+        return self._layout
+
+    @property
+    def columns(self) -> int:
+        """Columns of a state's f: every cell, or the fluid cells with storage='fluid'."""
+        return self.layout.columns if self.fluid_storage else self.cell_count
 
     @property
     def cell_count(self):
@@ -183,6 +270,9 @@ class FluidModel:
         return 2 * Q * np.dtype(_NP[self.precision]).itemsize
 
     def step_config(self, macro=False):
+        mask = self.solid is not None and not self.moving_solids
+        if self.fluid_storage and not mask:
+            raise SceneError("storage='fluid' needs fixed solid flags (solid= or set_solid)")
         return StepConfig(
             precision=self.precision,
             collision=self.collision,
@@ -199,8 +289,9 @@ class FluidModel:
             moving_solid=self.moving_solids,
             fixed_grains=bool(self.fixed_grains) and self.psm and not self.moving_solids,
             exchange=bool(self.psm_exchange),
-            mask=self.solid is not None and not self.moving_solids,
+            mask=mask,
             flat_index=Q * self.cell_count < 2**31,  # FluidState.f is a contiguous (Q, n) array
+            fluid_storage=self.fluid_storage,
         )
 
     def state(self, rho=1.0, u=(0.0, 0.0, 0.0)):
@@ -210,10 +301,15 @@ class FluidModel:
         u_a = np.broadcast_to(np.asarray(u, dtype=np.float64), (nz, ny, nx, 3))
         g = equilibrium(rho_a, u_a) - _W.reshape(Q, 1, 1, 1)
         st = FluidState(self)
-        st.f.assign(wp.array((g.reshape(Q, -1) * self.storage_scale).astype(_NP[self.precision]),
-                             dtype=self.storage_dtype, device=self.device))
-        st.rho.assign(wp.array(rho_a.reshape(-1), dtype=self.compute_dtype, device=self.device))
-        st.u.assign(wp.array(u_a.reshape(-1, 3), dtype=st.u.dtype, device=self.device))
+        st.set_f_lattice((g.reshape(Q, -1) * self.storage_scale).astype(_NP[self.precision]))
+        rho_c, u_c = rho_a.reshape(-1), u_a.reshape(-1, 3)
+        if self.fluid_storage:
+            # the solid cells hold no populations and no step writes their fields: they read as
+            # a step over the whole lattice writes them (ρ = 1, u = 0)
+            solid = self.solid.reshape(-1)
+            rho_c, u_c = np.where(solid, 1.0, rho_c), np.where(solid[:, None], 0.0, u_c)
+        st.rho.assign(wp.array(rho_c, dtype=self.compute_dtype, device=self.device))
+        st.u.assign(wp.array(u_c, dtype=st.u.dtype, device=self.device))
         return st
 
 
@@ -236,7 +332,8 @@ class FluidState:
         self._bounce_token = None  # the solver whose step wrote this state's bounce slots
         n = model.cell_count
         C = model.compute_dtype
-        self.f = wp.zeros((Q, n), dtype=model.storage_dtype, device=model.device)
+        # (Q, cells), or (Q, fluid cells) with storage="fluid" (FluidModel.layout gives the columns)
+        self.f = wp.zeros((Q, model.columns), dtype=model.storage_dtype, device=model.device)
         self.rho = wp.ones(n, dtype=C, device=model.device)
         self.u = wp.zeros(n, dtype=wp.types.vector(3, C), device=model.device)
 
@@ -249,10 +346,27 @@ class FluidState:
         return self.u.numpy().reshape(nz, ny, nx, 3)
 
     def f_numpy(self):
-        """Full populations f (not shifted), float64, shape (19, nz, ny, nx)."""
+        """Full populations f (not shifted), float64, shape (19, nz, ny, nx); with storage="fluid"
+        the solid cells (which hold no populations) read as the rest equilibrium w."""
         nx, ny, nz = self.model.shape
-        g = self.f.numpy().astype(np.float64) / self.model.storage_scale
+        g = self.f_lattice().astype(np.float64) / self.model.storage_scale
         return g.reshape(Q, nz, ny, nx) + _W.reshape(Q, 1, 1, 1)
+
+    def f_lattice(self):
+        """f as stored (f − w, × 2^12 for fp16), shape (19, cells) in lattice order, whatever the
+        storage (solid cells of storage="fluid" read 0): the form checkpoints hold."""
+        f = self.f.numpy()
+        return self.model.layout.scatter(f) if self.model.fluid_storage else f
+
+    def set_f_lattice(self, values):
+        """Write f from the stored form of :meth:`f_lattice` ((19, cells), storage dtype or cast)."""
+        m = self.model
+        values = np.asarray(values).reshape(Q, m.cell_count)
+        if m.fluid_storage:
+            values = m.layout.gather(values)
+        self.f.assign(wp.array(np.ascontiguousarray(values).astype(_NP[m.precision], copy=False),
+                               dtype=m.storage_dtype, device=m.device))
+        self.mark_modified()
 
     def mark_modified(self):
         """f was written from outside a step: the next step refills the bounce slots first."""
@@ -283,8 +397,10 @@ class PsmCoupling:
         self.particle_pos = wp.zeros(max(n_particles, 1), dtype=wp.vec3, device=device)
         self.particle_vel = wp.zeros(max(n_particles, 1), dtype=wp.vec3, device=device)
         self.particle_omega = wp.zeros(max(n_particles, 1), dtype=wp.vec3, device=device)
-        # total ε per cell, for grains at rest (FluidModel.fixed_grains); filled by the coupling
+        # total ε per cell, for grains at rest (FluidModel.fixed_grains); filled by the coupling,
+        # which advances ``epoch`` each time it does (a fluid-storage solver then gathers it again)
         self.cell_eps = wp.zeros(1, dtype=wp.float32, device=device)
+        self.epoch = 0
 
 
 class FluidSolver:
@@ -309,10 +425,12 @@ class FluidSolver:
         self.model = model
         self.device = model.device
         mask = model.step_config().mask
+        fluid_storage = model.fluid_storage
         if compact is None:
             compact = self.compact_default and self.device.is_cuda
-        self.compact = bool(compact) and mask
-        self.bounce_slots = bool(self.bounce_slots_default if bounce_slots is None else bounce_slots) and mask
+        self.compact = bool(compact) and mask and not fluid_storage
+        self.bounce_slots = bool(self.bounce_slots_default if bounce_slots is None else bounce_slots) and mask \
+            and not fluid_storage
         self._token = object()  # marks the states whose bounce slots this solver's steps wrote
         self._kernels = {m: make_step_kernel(dataclasses.replace(model.step_config(macro=m),
                                                                  compact=self.compact and not m,
@@ -338,7 +456,16 @@ class FluidSolver:
         self._seed = wp.zeros(2, dtype=wp.int32, device=d)
         self._link_mask = wp.zeros(1, dtype=wp.uint32, device=d)
         self._active = wp.zeros(1, dtype=wp.int32, device=d)
-        if mask:
+        self._row_words = wp.zeros(1, dtype=wp.uint64, device=d)
+        self._words_per_row = 0
+        self._eps_columns = {}  # fluid storage: id(psm) -> [epoch, ε per column]
+        if fluid_storage:
+            # no link mask: the layout's row tables say which pulled nodes are solid
+            lay = model.layout
+            self._active = lay.cells
+            self._n_active = lay.count
+            self._row_words, self._words_per_row = lay.row_words, lay.words
+        elif mask:
             nx, ny, nz = model.shape
             p = model.periodic
             offsets = wp.array([wp.vec3i(*[-e for e in E[q]]) for q in range(Q)], dtype=wp.vec3i, device=d)
@@ -399,8 +526,27 @@ class FluidSolver:
             self._active,
             float(np.float32(1.0 / nx)),
             float(np.float32(1.0 / (nx * ny))),
-            p.cell_eps,
+            self._cell_eps(p),
+            self._row_words,
+            self._words_per_row,
         ]
+
+    def _cell_eps(self, psm):
+        """The per-cell ε the step reads: the coupling's lattice field, or with storage="fluid" its
+        values at the fluid cells, one per column (gathered again when the coupling refilled it)."""
+        if not self.model.fluid_storage or psm.cell_eps.shape[0] != self.model.cell_count:
+            return psm.cell_eps
+        entry = self._eps_columns.get(id(psm))
+        if entry is None:
+            entry = [None, wp.zeros(self.model.columns, dtype=wp.float32, device=self.device), psm]
+            self._eps_columns[id(psm)] = entry
+        if entry[0] != psm.epoch:
+            lay = self.model.layout
+            if lay.count:
+                wp.launch(reduce.gather_float, dim=lay.count, inputs=[psm.cell_eps, lay.cells], outputs=[entry[1]],
+                          device=self.device)
+            entry[0] = psm.epoch
+        return entry[1]
 
     # indices of the kernel's scalar parameters that may change between steps (see _inputs)
     _SCALARS = slice(12, 19)
@@ -429,7 +575,11 @@ class FluidSolver:
         if entry is None:
             kernel = self._kernels[bool(macro)]
             nx, ny, nz = m.shape
-            if self.compact and not macro:
+            if m.fluid_storage:
+                # thread r: column r (the r-th fluid cell); on the CPU, equal slabs of columns
+                bounds = np.linspace(0, self._n_active, self.threads + 1).astype(int)
+                ranges = [(int(a), int(b - a)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+            elif self.compact and not macro:
                 # one launch over the fluid cells (thread t: the t-th of the list)
                 ranges = [(0, self._n_active)] if self._n_active else []
             else:
@@ -455,6 +605,8 @@ class FluidSolver:
         p = psm if psm is not None else self._no_psm
         self.ensure_bounce_slots(state_in)
         launches = self._launches(state_in, state_out, macro, p)
+        if m.fluid_storage:
+            self._cell_eps(p)  # re-gathered if the coupling refilled ε since the launches were recorded
         if self._pool is None or len(launches) == 1 or self.device.is_capturing:
             for launch in launches:  # a capture records the launches of its own thread only
                 launch.launch()
@@ -526,8 +678,13 @@ class FluidSolver:
         use = 0
         if m.solid is not None or m.moving_solids:
             use = 2 if (placeholders and m.moving_solids) else 1
-        wp.launch(reduce.total_mass_momentum, dim=m.cell_count,
-                  inputs=[state.f, m.flags, use, wp.float64(1.0 / m.storage_scale), self._totals], device=self.device)
+        n = m.cell_count
+        if m.fluid_storage:  # every column is a fluid cell
+            n, use = m.layout.count, 0
+        if n:
+            wp.launch(reduce.total_mass_momentum, dim=n,
+                      inputs=[state.f, m.flags, use, wp.float64(1.0 / m.storage_scale), self._totals],
+                      device=self.device)
         t = self._totals.numpy()
         return float(t[0]), t[1:4].copy()
 

@@ -31,8 +31,9 @@ _CONTACT_ARRAYS = ContactState.ARRAYS
 
 def _checkpoint_arrays(sim):
     # f as stored (fp16: (f - w) × 2^12), with the scale, so a checkpoint written before the scale
-    # existed (no "f_storage_scale": 1) is restored right
-    arrays = {"f": sim.fluid_state.f.numpy(), "f_storage_scale": np.float64(sim.fluid_model.storage_scale)}
+    # existed (no "f_storage_scale": 1) is restored right; every lattice cell, whatever
+    # fluid.storage, so a run resumes with the other storage too
+    arrays = {"f": sim.fluid_state.f_lattice(), "f_storage_scale": np.float64(sim.fluid_model.storage_scale)}
     for key, values in sim.history.items():
         arrays[f"history__{key}"] = np.asarray(values, dtype=np.int64 if key == "step" else np.float64)
     if getattr(sim, "moving", False):
@@ -65,8 +66,7 @@ def _restore(sim, step, arrays):
     saved_scale = float(arrays["f_storage_scale"]) if "f_storage_scale" in arrays else 1.0
     if saved_scale != sim.fluid_model.storage_scale:
         f = f.astype(np.float64) * (sim.fluid_model.storage_scale / saved_scale)
-    sim.fluid_state.f.assign(wp.array(f, dtype=sim.fluid_model.storage_dtype, device=sim.device))
-    sim.fluid_state.mark_modified()
+    sim.fluid_state.set_f_lattice(f)
     sim.step_count = int(step)
     sim.fluid_solver.steps_done = int(step)
     sim.history = {}

@@ -177,6 +177,7 @@ _FIELDS = [
     _enum("fluid.psm_weighting", ("nt", "epsilon"), "PSM weighting B: Noble–Torczynski formula B = ε(τ−½)/((1−ε)+(τ−½)), or B = ε."),
     _enum("fluid.psm_omega", ("particle", "source"), "PSM solid collision Ω^s uses f_−i^eq(U_f) (\"source\", Noble–Torczynski) or f_−i^eq(U_p) (\"particle\")."),
     _num("fluid.solid_subsamples", "int", 4, "Sub-samples per cell edge when computing the solid fraction ε of a cell.", ge=1, le=16),
+    _enum("fluid.storage", ("auto", "lattice", "fluid"), "Where the populations live around grains that do not move: every lattice cell, or only the fluid cells (\"fluid\": the cells wholly inside grains take no memory; same results bit for bit). \"auto\" picks the faster for the device (docs/performance.md)."),
     # [domain]
     _num("domain.cells_per_diameter", "int", 8, "Lattice cells across the reference diameter (d50 of the grains; the sphere diameter 2·radius_m for sphere_array/settling_sphere; the narrowest lateral width of size_m for poiseuille).", ge=4, le=64),
     _enum("domain.flow_axis", ("z", "x", "y"), "Axis of the mean flow (and of the bed height). Gravity acts along −z."),
@@ -261,6 +262,7 @@ class FluidParams:
     psm_weighting: str
     psm_omega: str
     solid_subsamples: int
+    storage: str
 
     @property
     def dynamic_viscosity_pa_s(self) -> float:
@@ -640,6 +642,13 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None) -> None:
 
     if v["run.min_steps"] > v["run.max_steps"]:
         raise SceneError(f"run.min_steps must be ≤ run.max_steps ({v['run.max_steps']}), got {v['run.min_steps']}")
+
+    if v["fluid.storage"] == "fluid":
+        fixed = kind == "sphere_array" or (kind in ("permeability", "fluidization") and v["particles.frozen"])
+        if not fixed:
+            raise SceneError(f"fluid.storage = 'fluid' stores the fluid cells around grains that do not move: it "
+                             f"needs scene.kind 'permeability' or 'fluidization' with particles.frozen = true, or "
+                             f"'sphere_array'; got scene.kind = '{kind}', particles.frozen = {v['particles.frozen']}")
 
     if v["flow.driver"] == "velocity" and v["flow.velocity_m_s"] is None:
         raise SceneError('flow.velocity_m_s is required when flow.driver = "velocity"')

@@ -271,7 +271,7 @@ class Simulation:
                                       bc_high="pressure", rho_low=self.rho_low, rho_high=self.rho_high, psm=True,
                                       psm_weighting=sc.fluid.psm_weighting, psm_omega=sc.fluid.psm_omega,
                                       moving_solids=self._moving_solids(), fixed_grains=self.frozen,
-                                      psm_exchange=not self.frozen, device=self.device)
+                                      psm_exchange=not self.frozen, storage=self._storage(), device=self.device)
         self.bed_bottom = bed_bottom
         self.bed_height0 = self._bed_height(pos, radii)
         box = None
@@ -344,7 +344,7 @@ class Simulation:
                                       magic_lambda=sc.fluid.magic_lambda, precision=sc.fluid.precision,
                                       body_force=(0.0, 0.0, units.acceleration_to_lattice(acc)), psm=True,
                                       psm_weighting=sc.fluid.psm_weighting, psm_omega=sc.fluid.psm_omega,
-                                      fixed_grains=True, device=self.device)
+                                      fixed_grains=True, storage=self._storage(), device=self.device)
         self.planes = None
         self._init_grains(np.array([[L / 2, L / 2, L / 2]]), np.array([a_m]), moving=False)
         self._init_fluid()
@@ -417,6 +417,17 @@ class Simulation:
         self._init_grains(start, np.array([a_m]), moving=True,
                           box=(np.zeros(3), np.array([lx, ly, lz])), walls="box")
         self._init_fluid()
+
+    # fluid.storage = "auto" around frozen grains: "fluid" (only the fluid cells' populations stored)
+    # where it measured faster, per device type (docs/performance.md, entry 23)
+    fluid_storage_auto = {"cpu": "lattice", "cuda": "lattice"}
+
+    def _storage(self):
+        """FluidModel.storage for a lattice whose grains do not move (scene key fluid.storage)."""
+        want = self.scene.fluid.storage
+        if self.frozen and want == "auto":
+            want = self.fluid_storage_auto["cuda" if self.device.is_cuda else "cpu"]
+        return want if self.frozen else "lattice"
 
     def _moving_solids(self):
         """Cells wholly inside moving grains as moving bounce-back nodes (particles.interior)."""
