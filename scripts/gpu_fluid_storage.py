@@ -1,7 +1,7 @@
 """The frozen bed's fluid steps with fluid.storage = "lattice" and "fluid" on one device (entry 23):
 the fluid cells' populations and the macroscopic fields after the same steps (replayed from CUDA
 graphs where the device has them), compared bit for bit.  One JSON line on stdout.
-usage: python scripts/gpu_fluid_storage.py [device] [cells_per_diameter] [steps]"""
+usage: python scripts/gpu_fluid_storage.py [device] [cells_per_diameter] [steps] [precisions, e.g. fp32,fp16]"""
 import json, os, sys
 import numpy as np
 import warp as wp
@@ -15,11 +15,12 @@ from warp_lbmdem.simulation import Simulation
 dev = wp.get_device(sys.argv[1] if len(sys.argv) > 1 else None)
 cpd = int(sys.argv[2]) if len(sys.argv) > 2 else 12
 steps = int(sys.argv[3]) if len(sys.argv) > 3 else 40
+precisions = (sys.argv[4] if len(sys.argv) > 4 else "fp32,fp16").split(",")
 pk = "gpu_inputs/default_packing.npz"
 packing = Packing.load(pk) if os.path.exists(pk) else None
 out = {}
 for storage in ("lattice", "fluid"):
-    for precision in ("fp32", "fp16"):
+    for precision in precisions:
         sim = Simulation(load_scene("default", overrides=[f"domain.cells_per_diameter={cpd}",
                                                           f"fluid.storage={storage}", f"fluid.precision={precision}"]),
                          device=dev, packing=packing)
@@ -32,7 +33,7 @@ for storage in ("lattice", "fluid"):
                                    sim.fluid_state.u.numpy(), sim.graph_replays)
 row = {"script": "gpu_fluid_storage", "device": dev.alias, "device_name": dev.name, "cells_per_diameter": cpd,
        "steps": steps}
-for precision in ("fp32", "fp16"):
+for precision in precisions:
     a, b = out["lattice", precision], out["fluid", precision]
     row[precision] = {"f_equal": bool(np.array_equal(a[0], b[0])), "rho_equal": bool(np.array_equal(a[1], b[1])),
                       "u_equal": bool(np.array_equal(a[2], b[2])),
