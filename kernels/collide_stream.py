@@ -519,26 +519,23 @@ def make_step_kernel(cfg: StepConfig):
                 if wp.static(FS and q != 0):
                     # the pulled node's column: its rank among the fluid cells, from its row's
                     # fluid bitmask word and the fluid cells before that word; a clear bit is a
-                    # solid node (bounce-back).  Outside a non-periodic axis the clamped
-                    # coordinates give a word that is read and dropped.
+                    # solid node (bounce-back).  Outside a non-periodic axis (a wall, already a
+                    # bounce, or a Zou-He face's unknown population) the clamped coordinates give
+                    # a word that is read and dropped.
                     cx = sx
                     cy = sy
                     cz = sz
-                    outside = False
                     if wp.static(not PX and E[q][0] != 0):
                         cx = wp.max(sx, 0)
-                        outside = outside or sx < 0
                     if wp.static(not PY and E[q][1] != 0):
                         cy = wp.max(sy, 0)
-                        outside = outside or sy < 0
                     if wp.static(not PZ and E[q][2] != 0):
                         cz = wp.max(sz, 0)
-                        outside = outside or sz < 0
                     # one 8-byte load: the word's fluid bits (low half) and the fluid cells before it
                     word = row_words[(cz * ny + cy) * words_per_row + (cx >> 5)]
                     mw = wp.uint32(word & wp.uint64(0xFFFFFFFF))
                     bit = wp.uint32(1) << wp.uint32(cx & 31)
-                    bounce = bounce or ((mw & bit) == wp.uint32(0) and not outside)
+                    bounce = bounce or ((mw & bit) == wp.uint32(0) and not unknown)
                     nbr = wp.int32(word >> wp.uint64(32)) + wp.bit_count(mw & (bit - wp.uint32(1)))
                 if wp.static(SOLID and q != 0 and not FS):
                     if wp.static(MASK):

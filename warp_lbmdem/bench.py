@@ -186,12 +186,14 @@ def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, vis
     """
     if bed not in ("both", "frozen", "moving"):
         raise ValueError(f"bench coupled: bed must be 'both', 'frozen' or 'moving', got {bed!r}")
-    storages = [x.strip() for x in str(storage).split(",") if x.strip()]
-    for x in storages:
-        if x not in ("auto", "lattice", "fluid"):
-            raise ValueError(f"bench coupled: storage must be 'auto', 'lattice' or 'fluid' (or a comma list), got {x!r}")
     from .packing import Packing
-    from .scene import load_scene
+    from .scene import SCHEMA, load_scene
+
+    storages = [x.strip() for x in str(storage).split(",") if x.strip()]
+    choices = SCHEMA["fluid.storage"].choices
+    for x in storages:  # all of them before the first row runs
+        if x not in choices:
+            raise ValueError(f"bench coupled: storage must be one of {choices} (or a comma list), got {x!r}")
 
     device = wp.get_device(device)
     if isinstance(packing, str):
