@@ -148,39 +148,45 @@ def test_bounce_slots_match_the_pulled_bounce_back(precision):
 def test_fluid_storage_matches_the_lattice_storage(precision):
     """FluidModel(storage="fluid") keeps the populations of the fluid cells only (FluidLayout: column
     r = the r-th fluid cell), finding each pulled node's column from per-row bitmask words.  Over
-    a sphere, a solid slab across the periodic x boundary, walls on y, pressure faces on z, a body
-    force and a non-uniform start, it gives the lattice storage's populations, ρ, u and totals bit
+    a sphere, a solid slab across the periodic x boundary, walls on y (or x), pressure faces on z, a
+    body force and a non-uniform start, on rows of one 32-cell word and of two, it gives the lattice storage's populations, ρ, u and totals bit
     for bit, with one CPU slab or three; its f has only the fluid columns; f_lattice/set_f_lattice
     round-trip, and f_numpy reads the rest equilibrium in solid cells."""
-    n = 10
-    solid = flows.sphere_mask(n, 3.0)
-    solid[2:5, :, 0] = True  # (z, y, x): solid cells on x = 0 beside x = n - 1 through the periodic wrap
-    solid[7, 3, 4:9] = True  # a lone solid run inside a row
-    fluid = ~solid.reshape(-1)
     rng = np.random.default_rng(5)
-    u0 = rng.uniform(-0.01, 0.01, size=(n, n, n, 3))
+    # rows of one word; and of two, whose x ∓ 1 cross a word boundary, with walls on x or on y
+    for nx, periodic in ((10, (True, False, False)), (37, (False, True, False)), (64, (True, False, False))):
+        n = 10
+        solid = np.zeros((n, n, nx), dtype=bool)
+        solid[:, :, :10] = flows.sphere_mask(n, 3.0)
+        solid[2:5, :, 0] = True  # (z, y, x): solid cells on x = 0 beside x = nx - 1 through the periodic wrap
+        solid[7, 3, 4:9] = True  # a lone solid run inside a row
+        if nx > 32:
+            solid[:, :, 10:] = rng.random((n, n, nx - 10)) < 0.3  # solid and fluid on both sides of x = 32
+            solid[5, :, nx - 1] = True  # and on x = nx - 1 beside x = 0
+        fluid = ~solid.reshape(-1)
+        u0 = rng.uniform(-0.01, 0.01, size=(n, n, nx, 3))
 
-    def run(storage, threads):
-        m = FluidModel(shape=(n, n, n), tau=0.9, precision=precision, solid=solid, periodic=(True, False, False),
-                       bc_axis=2, bc_low="pressure", bc_high="pressure", rho_low=1.003, rho_high=0.997,
-                       body_force=(1e-5, 0, 0), device="cpu", storage=storage)
-        s = FluidSolver(m, threads=threads)
-        a, b = m.state(u=u0), m.state()
-        for i in range(20):
-            s.step(a, b, macro=(i == 19))
-            a, b = b, a
-        s.close()
-        return m, a, s.totals(a)
+        def run(storage, threads):
+            m = FluidModel(shape=(nx, n, n), tau=0.9, precision=precision, solid=solid, periodic=periodic,
+                           bc_axis=2, bc_low="pressure", bc_high="pressure", rho_low=1.003, rho_high=0.997,
+                           body_force=(1e-5, 0, 0), device="cpu", storage=storage)
+            s = FluidSolver(m, threads=threads)
+            a, b = m.state(u=u0), m.state()
+            for i in range(20):
+                s.step(a, b, macro=(i == 19))
+                a, b = b, a
+            s.close()
+            return m, a, s.totals(a)
 
-    m_l, lat, tot_l = run("lattice", 2)
-    assert np.abs(lat.f.numpy()[:, fluid]).max() > 1e-4  # the flow is not at rest
-    for threads in (1, 3):
-        m_f, flu, tot_f = run("fluid", threads)
-        assert flu.f.shape == (19, int(fluid.sum()))
-        np.testing.assert_array_equal(flu.f.numpy(), lat.f.numpy()[:, fluid])
-        np.testing.assert_array_equal(flu.rho.numpy(), lat.rho.numpy())
-        np.testing.assert_array_equal(flu.u.numpy(), lat.u.numpy())
-        assert tot_f[0] == tot_l[0] and np.array_equal(tot_f[1], tot_l[1])
+        m_l, lat, tot_l = run("lattice", 2)
+        assert np.abs(lat.f.numpy()[:, fluid]).max() > 1e-4  # the flow is not at rest
+        for threads in (1, 3):
+            m_f, flu, tot_f = run("fluid", threads)
+            assert flu.f.shape == (19, int(fluid.sum()))
+            np.testing.assert_array_equal(flu.f.numpy(), lat.f.numpy()[:, fluid])
+            np.testing.assert_array_equal(flu.rho.numpy(), lat.rho.numpy())
+            np.testing.assert_array_equal(flu.u.numpy(), lat.u.numpy())
+            assert tot_f[0] == tot_l[0] and np.array_equal(tot_f[1], tot_l[1])
     dense = flu.f_lattice()
     np.testing.assert_array_equal(dense[:, fluid], lat.f.numpy()[:, fluid])
     assert not dense[:, ~fluid].any()
@@ -193,25 +199,36 @@ def test_fluid_storage_matches_the_lattice_storage(precision):
 
 def test_fluid_layout_columns_and_bad_storage():
     """The layout's row words give each fluid cell its column (rank in lattice order) and say which
-    cells are solid, on a row longer than one 32-bit word; a model without fixed solids, or with
+    cells are solid, on a row longer than one 32-bit word, with guard bits for the row neighbours
+    beyond a word (and across a periodic wrap) and each row's fluid count; a model without fixed solids, or with
     moving ones, has no fluid storage."""
     from warp_lbmdem.errors import SceneError
 
     rng = np.random.default_rng(1)
     solid = rng.random((3, 4, 70)) < 0.4
-    lay = lbm.FluidLayout(solid, "cpu")
-    assert lay.words == 3 and lay.count == int((~solid).sum())
-    words = lay.row_words.numpy()
     flat = solid.reshape(-1)
     ranks = np.cumsum(~flat) - 1
-    for cell in rng.integers(0, solid.size, size=300):
-        z, y, x = np.unravel_index(cell, solid.shape)
-        w = int(words[(z * 4 + y) * 3 + x // 32])
-        mask, prefix = w & 0xFFFFFFFF, w >> 32
-        assert bool(mask >> (x % 32) & 1) == (not flat[cell])
-        if not flat[cell]:
-            assert prefix + bin(mask & ((1 << (x % 32)) - 1)).count("1") == ranks[cell]
-            assert lay.cells_numpy[ranks[cell]] == cell
+    for periodic_x in (False, True):
+        lay = lbm.FluidLayout(solid, "cpu", periodic_x=periodic_x)
+        assert lay.words == 3 and lay.count == int((~solid).sum())
+        words = lay.row_words.numpy()
+        np.testing.assert_array_equal(lay.row_counts.numpy(), (~solid).sum(axis=2).reshape(-1))
+        cells = list(rng.integers(0, solid.size, size=300)) + [np.ravel_multi_index((1, 2, x), solid.shape)
+                                                               for x in (0, 31, 32, 63, 64, 69)]
+        for cell in cells:
+            z, y, x = np.unravel_index(cell, solid.shape)
+            w = int(words[(z * 4 + y) * 3 + x // 32])
+            window, prefix = w & (2**34 - 1), w >> 34
+            mask = window >> 1 & 0xFFFFFFFF
+            assert bool(mask >> (x % 32) & 1) == (not flat[cell])
+            assert int(lay.mask_numpy[(z * 4 + y) * 3 + x // 32]) == mask & ~(1 << 6 if x // 32 == 2 else 0)
+            # the guards: the row neighbours' bits; past the row's ends clear, or across the wrap
+            for dx in (-1, 1):
+                xn = (x + dx) % 70 if periodic_x else x + dx
+                assert bool(window >> (x % 32 + 1 + dx) & 1) == (0 <= xn < 70 and not solid[z, y, xn])
+            if not flat[cell]:
+                assert prefix + bin(mask & ((1 << (x % 32)) - 1)).count("1") == ranks[cell]
+                assert lay.cells_numpy[ranks[cell]] == cell
     with pytest.raises(SceneError, match="fixed solid flags"):
         FluidSolver(FluidModel(shape=(8, 8, 8), storage="fluid", device="cpu"))
     with pytest.raises(SceneError, match="moving_solids"):
