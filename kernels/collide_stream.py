@@ -155,6 +155,8 @@ def _src(q, a):
 # and the row of each direction
 PULL_ROWS = sorted({(-E[q][1], -E[q][2]) for q in range(1, Q)})
 ROW_OF = [PULL_ROWS.index((-E[q][1], -E[q][2])) if q else -1 for q in range(Q)]
+# a fluid-storage row word (lbm.FluidLayout): a 34-bit window of fluid bits, the prefix count above
+ROW_PREFIX_SHIFT = 34
 
 
 @lru_cache(maxsize=None)
@@ -509,7 +511,7 @@ def make_step_kernel(cfg: StepConfig):
                 rw_row = rw_z * ny + rw_y
                 rw_word = row_words[rw_row * words_per_row + rw_x]
                 rw_bits = wp.uint32((rw_word >> wp.uint64(rw_b)) & wp.uint64(7))
-                rw_r0 = wp.int32(rw_word >> wp.uint64(34)) + wp.bit_count(
+                rw_r0 = wp.int32(rw_word >> wp.uint64(wp.static(ROW_PREFIX_SHIFT))) + wp.bit_count(
                     wp.uint32((rw_word >> wp.uint64(1)) & wp.uint64(0xFFFFFFFF)) & rw_below)
                 rw_rm = rw_r0 - wp.int32(rw_bits & wp.uint32(1))
                 rw_rp = rw_r0 + wp.int32((rw_bits >> wp.uint32(1)) & wp.uint32(1))

@@ -23,8 +23,8 @@ import warp as wp
 
 from .errors import SceneError, StabilityError
 from .kernels import collide_stream, reduce
-from .kernels.collide_stream import (PSM_SLOTS, StepConfig, build_link_mask, make_step_kernel, prime_bounce_slots,
-                                      storage_scale)
+from .kernels.collide_stream import (PSM_SLOTS, ROW_PREFIX_SHIFT, StepConfig, build_link_mask, make_step_kernel,
+                                      prime_bounce_slots, storage_scale)
 from .kernels.lattice import CS2, E, OPP, Q, W
 from .units import check_tau, omega_minus_from_lambda
 
@@ -79,8 +79,6 @@ class FluidLayout:
     8 bytes per 32 cells (3.4 MB at 36 cells/d: cache resident on a GPU).
     """
 
-    PREFIX_SHIFT = 34
-
     def __init__(self, solid, device, periodic_x=False):
         solid = np.asarray(solid, dtype=bool)
         nz, ny, nx = solid.shape
@@ -104,12 +102,13 @@ class FluidLayout:
             window |= padded[:, i:i + 32 * self.words:32].astype(np.uint64) << np.uint64(i)
         prefix = np.zeros(len(counts), dtype=np.int64)
         np.cumsum(counts[:-1], out=prefix[1:])
-        if self.count >= 2**30:
-            raise SceneError(f"storage='fluid' indexes at most 2^30 - 1 fluid cells, got {self.count}")
+        if self.count >= 2**(64 - ROW_PREFIX_SHIFT):
+            raise SceneError(f"storage='fluid' indexes at most 2^{64 - ROW_PREFIX_SHIFT} - 1 fluid cells, "
+                             f"got {self.count}")
         self.cells = wp.array(self.cells_numpy if self.count else np.zeros(1, np.int32), dtype=wp.int32,
                               device=device)
         self.prefix_numpy = prefix.astype(np.int32)
-        self.row_words = wp.array(window.reshape(-1) | (prefix.astype(np.uint64) << np.uint64(self.PREFIX_SHIFT)),
+        self.row_words = wp.array(window.reshape(-1) | (prefix.astype(np.uint64) << np.uint64(ROW_PREFIX_SHIFT)),
                                   dtype=wp.uint64, device=device)
         self.row_counts = wp.array(fluid.sum(axis=1).astype(np.int32), dtype=wp.int32, device=device)
 
