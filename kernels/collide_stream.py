@@ -93,6 +93,17 @@ def claim_slot(psm_particle: wp.array2d(dtype=wp.int32), entry: int, p: int) -> 
 
 
 @wp.func
+def claim_node_grain(psm_index: wp.array(dtype=wp.int32), psm_particle: wp.array2d(dtype=wp.int32), entry: int,
+                     node: int) -> int:
+    """A slot in ``entry`` for the grain that covers the bounce-back node ``node`` (its entry's
+    slot 0); -1 if the node has no entry (a solid that is no grain) or the entry is full."""
+    e = psm_index[node]
+    if e < 0:
+        return -1
+    return claim_slot(psm_particle, entry, psm_particle[e, 0])
+
+
+@wp.func
 def div_small(t: int, n: int, inv_n: float) -> int:
     """t // n for 0 <= t < 2^31, n > 0 and a quotient below 2^22, with inv_n = float32(1 / n): the
     float estimate is off by at most one (relative error ~2^-23), and one correction each way
@@ -155,6 +166,8 @@ def _src(q, a):
 # and the row of each direction
 PULL_ROWS = sorted({(-E[q][1], -E[q][2]) for q in range(1, Q)})
 ROW_OF = [PULL_ROWS.index((-E[q][1], -E[q][2])) if q else -1 for q in range(Q)]
+# e_q + 1 of every direction in 2-bit fields, one word per axis (a direction picked at run time)
+E_BITS = [sum((E[q][a] + 1) << (2 * q) for q in range(Q)) for a in range(3)]
 # a fluid-storage row word (lbm.FluidLayout): a 34-bit window of fluid bits, the prefix count above
 ROW_PREFIX_SHIFT = 34
 
@@ -529,10 +542,18 @@ def make_step_kernel(cfg: StepConfig):
 
         g = V19()
         mem = V3()
-        link_p0 = int(-1)  # up to two grains whose moving walls this cell's links hit
+        solid_node = int(-1)  # (with forces) a bounce-back node this cell's links hit, lattice index
+        # up to three grains whose moving walls this cell's links hit (a fourth is counted with the
+        # third); which links hit a moving wall, and which of them hit the second or third grain
+        link_p0 = int(-1)
         link_p1 = int(-1)
+        link_p2 = int(-1)
         link_m0 = V3()
         link_m1 = V3()
+        link_m2 = V3()
+        wall_bits = int(0)
+        wall_sel1 = int(0)
+        wall_sel2 = int(0)
         for q in range(Q):
             sx = x
             sy = y
@@ -566,11 +587,26 @@ def make_step_kernel(cfg: StepConfig):
                     bounce = bounce or sy < 0
                 if wp.static(WALL[2] and E[q][2] != 0):
                     bounce = bounce or sz < 0
+            wall_b = bounce  # a link out through a bounce-back wall of the domain: no grain's momentum
             if wp.static(not MOVING):
                 # one load from a selected address, no branch: the thread's 19 loads do not wait on
                 # its neighbour flags (a bounce reads the opposite population of this cell; an
                 # unknown Zou-He population is rebuilt below, and reads this cell meanwhile)
-                nbr = cell
+                # the pulled node's lattice index (cell + offsets); the column of f it reads
+                node = cell
+                if wp.static(_src(q, 0) == -1):
+                    node = node + ox_m
+                if wp.static(_src(q, 0) == 1):
+                    node = node + ox_p
+                if wp.static(_src(q, 1) == -1):
+                    node = node + oy_m
+                if wp.static(_src(q, 1) == 1):
+                    node = node + oy_p
+                if wp.static(_src(q, 2) == -1):
+                    node = node + oz_m
+                if wp.static(_src(q, 2) == 1):
+                    node = node + oz_p
+                nbr = node
                 if wp.static(FS):
                     nbr = me
                 if wp.static(FS and q != 0):
@@ -595,19 +631,6 @@ def make_step_kernel(cfg: StepConfig):
                     else:
                         if not bounce and not unknown:
                             bounce = flags[(sz * ny + sy) * nx + sx] != wp.uint8(0)
-                if wp.static(not FS):
-                    if wp.static(_src(q, 0) == -1):
-                        nbr = nbr + ox_m
-                    if wp.static(_src(q, 0) == 1):
-                        nbr = nbr + ox_p
-                    if wp.static(_src(q, 1) == -1):
-                        nbr = nbr + oy_m
-                    if wp.static(_src(q, 1) == 1):
-                        nbr = nbr + oy_p
-                    if wp.static(_src(q, 2) == -1):
-                        nbr = nbr + oz_m
-                    if wp.static(_src(q, 2) == 1):
-                        nbr = nbr + oz_p
                 v = C(0.0)
                 if wp.static(FLAT):
                     # one 32-bit index per load (a 2-D index costs two 64-bit products and adds)
@@ -629,59 +652,96 @@ def make_step_kernel(cfg: StepConfig):
                 g[q] = v
                 if wp.static(SOLID and PSM and q != 0):
                     # link to a node wholly inside a grain: the bounce gives the fluid
-                    # 2 f e_q of momentum, which the grain must lose (momentum exchange)
-                    fb = wp.where(bounce or solid_b, C(2.0) * (v + C(wp.static(W[q]))), C(0.0))
+                    # 2 f e_q of momentum, which the grain must lose (momentum exchange); a bounce
+                    # off a wall of the domain is no grain's
+                    to_grain = (bounce and not wall_b) or solid_b
+                    fb = wp.where(to_grain, C(2.0) * (v + C(wp.static(W[q]))), C(0.0))
                     mem = mem + V3(fb * C(wp.static(float(E[q][0]))), fb * C(wp.static(float(E[q][1]))),
                                    fb * C(wp.static(float(E[q][2]))))
+                    if wp.static(EXCHANGE):
+                        solid_node = wp.where(to_grain, node, solid_node)
             else:
-                if not unknown:
-                    src = (sz * ny + sy) * nx + sx
-                    moving_wall = False
-                    if wp.static(SOLID and q != 0):
-                        if not bounce:
-                            fs = flags[src]
-                            if wp.static(MOVING):
-                                moving_wall = fs == wp.uint8(2) or fs == wp.uint8(4)
-                                bounce = fs == wp.uint8(1)
-                            else:
-                                bounce = fs != wp.uint8(0)
-                    if wp.static(MOVING and q != 0):
-                        if moving_wall:
-                            # moving bounce-back (Ladd 1994) at the link's midpoint, velocity of the grain
-                            # that covers the source node; 2 (f - w) + 6 w e.U_w along e_q goes to that grain
-                            es = psm_index[src]
-                            pw = psm_particle[es, 0]
-                            mid = wp.vec3(float(x) + 0.5 - 0.5 * float(wp.static(E[q][0])),
-                                          float(y) + 0.5 - 0.5 * float(wp.static(E[q][1])),
-                                          float(z) + 0.5 - 0.5 * float(wp.static(E[q][2])))
-                            uw = grain_velocity_at(mid, pw, particle_pos, particle_vel, particle_omega, nx, ny, nz,
-                                                   wp.static(int(PX)), wp.static(int(PY)), wp.static(int(PZ)))
-                            euw = C(wp.static(float(E[q][0])) * uw[0] + wp.static(float(E[q][1])) * uw[1] +
-                                    wp.static(float(E[q][2])) * uw[2])
-                            fo = C(f_in[wp.static(OPP[q]), cell]) * C(wp.static(INV_SCALE))
-                            g[q] = fo + C(wp.static(6.0 * W[q])) * euw
-                            # without the ambient part 2 w e_q: it sums to zero over a grain's closed
-                            # surface, but not where touching grains hide links from each other, where it
-                            # would press them together with the lattice's ambient pressure ρ0/3
-                            fb = C(2.0) * fo + C(wp.static(6.0 * W[q])) * euw
-                            dl = V3(fb * C(wp.static(float(E[q][0]))), fb * C(wp.static(float(E[q][1]))),
-                                    fb * C(wp.static(float(E[q][2]))))
-                            if link_p0 < 0 or link_p0 == pw:
-                                link_p0 = pw
-                                link_m0 = link_m0 + dl
-                            else:
-                                link_p1 = pw
-                                link_m1 = link_m1 + dl
-                    if bounce and not moving_wall:
-                        g[q] = C(f_in[wp.static(OPP[q]), cell]) * C(wp.static(INV_SCALE))
-                        if wp.static(SOLID and PSM and q != 0):
-                            # link to a node wholly inside a grain: the bounce gives the fluid
-                            # 2 f e_q of momentum, which the grain must lose (momentum exchange)
-                            fb = C(2.0) * (g[q] + C(wp.static(W[q])))
-                            mem = mem + V3(fb * C(wp.static(float(E[q][0]))), fb * C(wp.static(float(E[q][1]))),
-                                           fb * C(wp.static(float(E[q][2]))))
-                    if not bounce and not moving_wall:
-                        g[q] = C(f_in[q, src]) * C(wp.static(INV_SCALE))
+                # moving grains: one load from a selected address, as above.  The pulled node's flag
+                # says fluid (0, 5), a fixed bounce-back node (1) or a node inside a moving grain
+                # (2, 4: a moving wall, whose velocity term is added after the loop)
+                src = (sz * ny + sy) * nx + sx
+                if wp.static(q == 0):
+                    g[q] = C(f_in[0, cell]) * C(wp.static(INV_SCALE))
+                else:
+                    fs = flags[wp.where(bounce or unknown, cell, src)]
+                    wall_q = not (bounce or unknown) and (fs == wp.uint8(2) or fs == wp.uint8(4))
+                    bounce = bounce or fs == wp.uint8(1)
+                    wall_bits = wall_bits | wp.where(wall_q, wp.static(1 << q), 0)
+                    back = bounce or wall_q
+                    v = C(f_in[wp.where(back, wp.static(OPP[q]), wp.static(q)),
+                               wp.where(back or unknown, cell, src)]) * C(wp.static(INV_SCALE))
+                    v = wp.where(unknown, C(0.0), v)
+                    g[q] = v
+                    # a bounce off a fixed solid node (1) or a wall of the domain: neither is a grain,
+                    # so its momentum goes to no grain (the grains' links are the moving walls)
+
+        if wp.static(MOVING):
+            if wall_bits != 0:
+                # the moving walls' velocity term.  The wall velocity at the link's midpoint
+                # c - e_q / 2 is U + w x (c - e_q / 2 - X), and e_q.(w x e_q) = 0, so e_q.U_w is
+                # e_q.U_c with U_c the grain's velocity at this cell's centre c: one per grain.
+                # 2 (f - w) + 6 w e.U_w along e_q goes to that grain, without the ambient part
+                # 2 w e_q: it sums to zero over a grain's closed surface, but not where touching
+                # grains hide links from each other, where it would press them together with the
+                # lattice's ambient pressure rho0/3
+                # which grain covers each moving-wall link's node: a loop over the set bits (not
+                # unrolled: 18 copies of the two dependent loads cost registers and spills)
+                todo = wall_bits
+                while todo != 0:
+                    low = todo & (-todo)
+                    todo = todo ^ low
+                    qw = int(wp.bit_count(wp.uint32(low - 1)))
+                    # e_q of the link from three 2-bit fields; the node is cell - e_q (wraps included)
+                    qs = wp.uint64(2 * qw)
+                    wx = int((wp.uint64(wp.static(E_BITS[0])) >> qs) & wp.uint64(3)) - 1
+                    wy = int((wp.uint64(wp.static(E_BITS[1])) >> qs) & wp.uint64(3)) - 1
+                    wz = int((wp.uint64(wp.static(E_BITS[2])) >> qs) & wp.uint64(3)) - 1
+                    node = cell + wp.where(wx == 1, ox_m, wp.where(wx == -1, ox_p, 0)) + \
+                        wp.where(wy == 1, oy_m, wp.where(wy == -1, oy_p, 0)) + \
+                        wp.where(wz == 1, oz_m, wp.where(wz == -1, oz_p, 0))
+                    pw = psm_particle[psm_index[node], 0]
+                    if link_p0 < 0 or link_p0 == pw:
+                        link_p0 = pw
+                    elif link_p1 < 0 or link_p1 == pw:
+                        link_p1 = pw
+                        wall_sel1 = wall_sel1 | low
+                    else:
+                        if link_p2 < 0:
+                            link_p2 = pw
+                        wall_sel2 = wall_sel2 | low
+                centre_w = wp.vec3(float(x) + 0.5, float(y) + 0.5, float(z) + 0.5)
+                uc0 = wp.vec3()
+                uc1 = wp.vec3()
+                uc2 = wp.vec3()
+                if link_p0 >= 0:
+                    uc0 = grain_velocity_at(centre_w, link_p0, particle_pos, particle_vel, particle_omega, nx, ny,
+                                            nz, wp.static(int(PX)), wp.static(int(PY)), wp.static(int(PZ)))
+                if link_p1 >= 0:
+                    uc1 = grain_velocity_at(centre_w, link_p1, particle_pos, particle_vel, particle_omega, nx, ny,
+                                            nz, wp.static(int(PX)), wp.static(int(PY)), wp.static(int(PZ)))
+                if link_p2 >= 0:
+                    uc2 = grain_velocity_at(centre_w, link_p2, particle_pos, particle_vel, particle_omega, nx, ny,
+                                            nz, wp.static(int(PX)), wp.static(int(PY)), wp.static(int(PZ)))
+                for q in range(1, Q):
+                    # branch-free over the links (a write to g in a branch costs a copy of g)
+                    hit = (wall_bits & wp.static(1 << q)) != 0
+                    in1 = (wall_sel1 & wp.static(1 << q)) != 0
+                    in2 = (wall_sel2 & wp.static(1 << q)) != 0
+                    uw = wp.where(in1, uc1, wp.where(in2, uc2, uc0))
+                    euw6 = wp.where(hit, C(wp.static(6.0 * W[q])) * C(wp.static(float(E[q][0])) * uw[0] +
+                                    wp.static(float(E[q][1])) * uw[1] + wp.static(float(E[q][2])) * uw[2]), C(0.0))
+                    fb = wp.where(hit, C(2.0) * g[q] + euw6, C(0.0))
+                    g[q] = g[q] + euw6
+                    dl = V3(fb * C(wp.static(float(E[q][0]))), fb * C(wp.static(float(E[q][1]))),
+                            fb * C(wp.static(float(E[q][2]))))
+                    link_m1 = link_m1 + wp.where(in1, dl, V3())
+                    link_m2 = link_m2 + wp.where(in2, dl, V3())
+                    link_m0 = link_m0 + wp.where(hit and not (in1 or in2), dl, V3())
 
         if wp.static(LATE_EXIT):
             if (lm & wp.uint32(1)) != wp.uint32(0):
@@ -718,6 +778,9 @@ def make_step_kernel(cfg: StepConfig):
         b_total = C(0.0)
         entry = int(-1)
         b_slot = V4()
+        # the slot that takes the bounce-back links' momentum where no slot has ε > 0 (a cell
+        # beside a bounce-back node that the sub-sampling found empty)
+        first_slot = int(-1)
         up_slot0 = V3()
         up_slot1 = V3()
         up_slot2 = V3()
@@ -747,6 +810,8 @@ def make_step_kernel(cfg: StepConfig):
                 centre = wp.vec3(float(x) + 0.5, float(y) + 0.5, float(z) + 0.5)
                 for k in range(K):
                     p = psm_particle[entry, k]
+                    if p >= 0 and first_slot < 0:
+                        first_slot = k
                     if p >= 0 and eps_total > C(0.0):
                         b_slot[k] = b_total * C(psm_eps[entry, k]) / eps_total
                         if wp.static(not FIXED):
@@ -875,8 +940,12 @@ def make_step_kernel(cfg: StepConfig):
                         out[q] = C(wp.static(W[q])) * drho
                     ms = -V3(jx, jy, jz)
                 if wp.static(EXCHANGE):
+                    if first_slot < 0 and solid_node >= 0:
+                        # no slot has ε > 0 (the sub-sampling found the cell empty) but a link hits
+                        # a grain's bounce-back node: that grain takes a slot (ε 0) for the momentum
+                        first_slot = claim_node_grain(psm_index, psm_particle, entry, solid_node)
                     for k in range(K):
-                        share = C(0.0)
+                        share = wp.where(k == first_slot, C(1.0), C(0.0))
                         if b_total > C(0.0):
                             share = b_slot[k] / b_total
                         xch = (ms + mem) * share
@@ -886,13 +955,18 @@ def make_step_kernel(cfg: StepConfig):
             if entry >= 0:
                 s0 = int(-1)
                 s1 = int(-1)
+                s2 = int(-1)
                 sr = int(-1)
                 jr = V3()
+                if wp.static(SOLID and not MOVING):
+                    if first_slot < 0 and solid_node >= 0:  # (as for grains at rest, above)
+                        first_slot = claim_node_grain(psm_index, psm_particle, entry, solid_node)
                 if wp.static(MOVING):
                     # the moving walls' link momenta go to their grains' slots (a grain with no
                     # slot here gets one, ε = 0: it only carries the exchange)
                     s0 = claim_slot(psm_particle, entry, link_p0)
                     s1 = claim_slot(psm_particle, entry, link_p1)
+                    s2 = claim_slot(psm_particle, entry, link_p2)
                     if fl == wp.uint8(5):
                         # the placeholder's content becomes fluid: the grain gives up its momentum
                         own = stored_moments(f_in, cell)
@@ -936,8 +1010,10 @@ def make_step_kernel(cfg: StepConfig):
                                 mx += d * ex
                                 my += d * ey
                                 mz += d * ez
+                    sh = wp.where(k == first_slot, C(1.0), C(0.0))
                     if b_total > C(0.0):
                         sh = bk / b_total
+                    if wp.static(not MOVING):  # (moving grains: their links are the moving walls)
                         mx += mem[0] * sh
                         my += mem[1] * sh
                         mz += mem[2] * sh
@@ -950,6 +1026,10 @@ def make_step_kernel(cfg: StepConfig):
                             mx += link_m1[0]
                             my += link_m1[1]
                             mz += link_m1[2]
+                        if k == s2:
+                            mx += link_m2[0]
+                            my += link_m2[1]
+                            mz += link_m2[2]
                         if k == sr:
                             mx += jr[0]
                             my += jr[1]
@@ -977,6 +1057,8 @@ def make_step_kernel(cfg: StepConfig):
                                 xch = xch + link_m0
                             if k == s1:
                                 xch = xch + link_m1
+                            if k == s2:
+                                xch = xch + link_m2
                             if k == sr:
                                 xch = xch + jr
                         psm_exchange[entry, k] = wp.vec3(float(xch[0]), float(xch[1]), float(xch[2]))

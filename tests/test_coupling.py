@@ -77,9 +77,9 @@ def test_sc_array_zick_homsy_16_and_8_cells():
     # equilibrium): 16 cells/d −3.1 %, −5.0 %, −7.5 %; 8 cells/d −9.1 %, −13.1 %, −27.9 % (fails the 3 %).
     # Since then a fixed grain's wholly covered cells are bounce-back nodes: K from the flux is back to
     # −0.8/−1.2/−2.8 %.  K_force (measured force plus the pressure-gradient share of the solid volume)
-    # was within 0.4–1.2 % with the Omega swap; with bounce-back nodes and link momentum it is −4.3, −2.6,
-    # −0.1 %: the forcing share uses Σε while the fluid is forced with (1 − B), B ≠ ε in partial cells.
-    # Known gap, bounded here at 5 % until the force bookkeeping is made exact.
+    # was within 0.4–1.2 % with the Omega swap; with bounce-back nodes and link momentum it was −4.3, −2.6,
+    # −0.1 %: links from cells with an entry but no slot of ε > 0 into the core lost their momentum.
+    # Since they give the core's grain a slot: +0.40, −0.15, +1.19 % (docs/accuracy.md §1).
     r16 = cc.sc_array_zick_homsy(16, device=DEVICE)
     r8 = cc.sc_array_zick_homsy(8, device=DEVICE)
     for a, b in zip(r16["rows"], r8["rows"]):
@@ -87,7 +87,7 @@ def test_sc_array_zick_homsy_16_and_8_cells():
               f"K_force/K - 1 = {a['force_vs_flux']:+.4f}")
         assert abs(a["error"]) < 0.03
         assert abs(b["error"]) > abs(a["error"])  # coarser is worse
-        assert abs(a["force_vs_flux"]) < 0.05
+        assert abs(a["force_vs_flux"]) < 0.02
 
 
 # --- 3. moving spheres ---------------------------------------------------------------------
@@ -293,6 +293,34 @@ def test_force_reduction_matches_a_direct_sum():
     finally:
         coupling.FORCE_CHUNK = 8
     np.testing.assert_allclose(f1, f8, rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.parametrize("kind", ["moving", "fixed"])
+def test_grain_touching_a_domain_wall_feels_no_force_from_the_wall(kind):
+    """A grain at rest against a bounce-back wall of the domain, in fluid at rest: the wall's
+    bounce-back is not the grain's, so the force is zero (the bug it guards against charged the
+    wall's pressure, ~ρ0/3 a cell face, to the grain: -8 lattice units here)."""
+    from warp_lbmdem.flows import FULLY_COVERED
+    from warp_lbmdem.lbm import FluidSolver
+
+    kw = {"moving_solids": True} if kind == "moving" else {"fixed_grains": True}
+    forces = []
+    for zc in (4.2, 8.0):  # touching the z = 0 wall (cells at z = 0 partially covered), and clear of it
+        model, psm = cc.sphere_psm((16, 16, 16), [[8.0, 8.0, zc]], [4.0], periodic=(True, True, False),
+                                   device=DEVICE, **kw)
+        if kind == "fixed":
+            model.set_solid(psm.solid_fraction() >= FULLY_COVERED)
+        assert (psm.solid_fraction()[0] > 0).any() == (zc < 5)  # (z, y, x): the wall layer is covered
+        solver = FluidSolver(model)
+        a, b = model.state(), model.state()
+        for _ in range(10):
+            solver.step(a, b, psm=psm.arrays)
+            a, b = b, a
+        solver.close()
+        forces.append(psm.hydrodynamic_forces()[0].numpy()[0])
+    print(kind, forces)
+    for f in forces:
+        assert np.abs(f).max() < 1e-4, forces
 
 
 def test_grain_larger_than_the_lattice_was_built_for_is_an_error():
