@@ -437,6 +437,13 @@ def _zick_homsy(quick, device, precision):
                  settings=f"16 cells/d ({x['cells']}³), TRT τ 1, {p}")
         rr.wall_s = x["seconds"]
         out.append(rr)
+        # the hydrodynamic force on the sphere (plus the pressure gradient's share of its volume)
+        # balances the driving force that the flux says: the momentum bookkeeping of its links
+        rf = row(f"zick_homsy[φ={x['phi']}].force", "K from the force on the sphere", x["K_force"], x["K"],
+                 "K from the flux, same run (force balance)", 0.02,
+                 settings=f"16 cells/d ({x['cells']}³), TRT τ 1, {p}")
+        rf.wall_s = 0.0
+        out.append(rf)
     return out
 
 
