@@ -727,21 +727,48 @@ def make_step_kernel(cfg: StepConfig):
                 if link_p2 >= 0:
                     uc2 = grain_velocity_at(centre_w, link_p2, particle_pos, particle_vel, particle_omega, nx, ny,
                                             nz, wp.static(int(PX)), wp.static(int(PY)), wp.static(int(PZ)))
-                for q in range(1, Q):
-                    # branch-free over the links (a write to g in a branch costs a copy of g)
-                    hit = (wall_bits & wp.static(1 << q)) != 0
-                    in1 = (wall_sel1 & wp.static(1 << q)) != 0
-                    in2 = (wall_sel2 & wp.static(1 << q)) != 0
-                    uw = wp.where(in1, uc1, wp.where(in2, uc2, uc0))
-                    euw6 = wp.where(hit, C(wp.static(6.0 * W[q])) * C(wp.static(float(E[q][0])) * uw[0] +
-                                    wp.static(float(E[q][1])) * uw[1] + wp.static(float(E[q][2])) * uw[2]), C(0.0))
-                    fb = wp.where(hit, C(2.0) * g[q] + euw6, C(0.0))
-                    g[q] = g[q] + euw6
-                    dl = V3(fb * C(wp.static(float(E[q][0]))), fb * C(wp.static(float(E[q][1]))),
-                            fb * C(wp.static(float(E[q][2]))))
-                    link_m1 = link_m1 + wp.where(in1, dl, V3())
-                    link_m2 = link_m2 + wp.where(in2, dl, V3())
-                    link_m0 = link_m0 + wp.where(hit and not (in1 or in2), dl, V3())
+                # then over the links, branch-free (a write to g in a branch costs a copy of g), with
+                # e_q's components as static signs (no products); mode 0 is the usual cell, whose
+                # walls are all one grain's, mode 1 the cell beside two or three grains
+                multi = (wall_sel1 | wall_sel2) != 0
+                for mode in range(2):
+                    if multi == wp.static(mode == 1):
+                        for q in range(1, Q):
+                            hit = (wall_bits & wp.static(1 << q)) != 0
+                            uw = uc0
+                            in1 = False
+                            in2 = False
+                            if wp.static(mode == 1):
+                                in1 = (wall_sel1 & wp.static(1 << q)) != 0
+                                in2 = (wall_sel2 & wp.static(1 << q)) != 0
+                                uw = wp.where(in1, uc1, wp.where(in2, uc2, uc0))
+                            eu = C(0.0)
+                            for a in range(3):
+                                if wp.static(E[q][a] == 1):
+                                    eu = eu + C(uw[a])
+                                if wp.static(E[q][a] == -1):
+                                    eu = eu - C(uw[a])
+                            euw6 = wp.where(hit, C(wp.static(6.0 * W[q])) * eu, C(0.0))
+                            fb = wp.where(hit, C(2.0) * g[q] + euw6, C(0.0))
+                            g[q] = g[q] + euw6
+                            f0 = fb
+                            f1 = C(0.0)
+                            f2 = C(0.0)
+                            if wp.static(mode == 1):
+                                f0 = wp.where(in1 or in2, C(0.0), fb)
+                                f1 = wp.where(in1, fb, C(0.0))
+                                f2 = wp.where(in2, fb, C(0.0))
+                            for a in range(3):
+                                if wp.static(E[q][a] == 1):
+                                    link_m0[a] = link_m0[a] + f0
+                                    if wp.static(mode == 1):
+                                        link_m1[a] = link_m1[a] + f1
+                                        link_m2[a] = link_m2[a] + f2
+                                if wp.static(E[q][a] == -1):
+                                    link_m0[a] = link_m0[a] - f0
+                                    if wp.static(mode == 1):
+                                        link_m1[a] = link_m1[a] - f1
+                                        link_m2[a] = link_m2[a] - f2
 
         if wp.static(LATE_EXIT):
             if (lm & wp.uint32(1)) != wp.uint32(0):
