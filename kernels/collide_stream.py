@@ -93,14 +93,13 @@ def claim_slot(psm_particle: wp.array2d(dtype=wp.int32), entry: int, p: int) -> 
 
 
 @wp.func
-def claim_node_grain(psm_index: wp.array(dtype=wp.int32), psm_particle: wp.array2d(dtype=wp.int32), entry: int,
-                     node: int) -> int:
-    """A slot in ``entry`` for the grain that covers the bounce-back node ``node`` (its entry's
-    slot 0); -1 if the node has no entry (a solid that is no grain) or the entry is full."""
+def node_grain(psm_index: wp.array(dtype=wp.int32), psm_particle: wp.array2d(dtype=wp.int32), node: int) -> int:
+    """The grain that covers the bounce-back node ``node`` (its entry's slot 0); -1 if the node has
+    no entry (a solid that is no grain)."""
     e = psm_index[node]
     if e < 0:
         return -1
-    return claim_slot(psm_particle, entry, psm_particle[e, 0])
+    return psm_particle[e, 0]
 
 
 @wp.func
@@ -704,7 +703,7 @@ def make_step_kernel(cfg: StepConfig):
                     node = cell + wp.where(wx == 1, ox_m, wp.where(wx == -1, ox_p, 0)) + \
                         wp.where(wy == 1, oy_m, wp.where(wy == -1, oy_p, 0)) + \
                         wp.where(wz == 1, oz_m, wp.where(wz == -1, oz_p, 0))
-                    pw = psm_particle[psm_index[node], 0]
+                    pw = node_grain(psm_index, psm_particle, node)
                     if link_p0 < 0 or link_p0 == pw:
                         link_p0 = pw
                     elif link_p1 < 0 or link_p1 == pw:
@@ -970,7 +969,7 @@ def make_step_kernel(cfg: StepConfig):
                     if first_slot < 0 and solid_node >= 0:
                         # no slot has ε > 0 (the sub-sampling found the cell empty) but a link hits
                         # a grain's bounce-back node: that grain takes a slot (ε 0) for the momentum
-                        first_slot = claim_node_grain(psm_index, psm_particle, entry, solid_node)
+                        first_slot = claim_slot(psm_particle, entry, node_grain(psm_index, psm_particle, solid_node))
                     for k in range(K):
                         share = wp.where(k == first_slot, C(1.0), C(0.0))
                         if b_total > C(0.0):
@@ -987,7 +986,7 @@ def make_step_kernel(cfg: StepConfig):
                 jr = V3()
                 if wp.static(SOLID and not MOVING):
                     if first_slot < 0 and solid_node >= 0:  # (as for grains at rest, above)
-                        first_slot = claim_node_grain(psm_index, psm_particle, entry, solid_node)
+                        first_slot = claim_slot(psm_particle, entry, node_grain(psm_index, psm_particle, solid_node))
                 if wp.static(MOVING):
                     # the moving walls' link momenta go to their grains' slots (a grain with no
                     # slot here gets one, ε = 0: it only carries the exchange)
