@@ -2,7 +2,7 @@
 # GPU session stages, run after the warp wheel is installed in ~/site (docs/performance.md, "GPU session").
 # usage: bash scripts/gpu_session.sh STAGE...
 #   next info lbm graphs dem coupled frozen storage fluidization perf core experiments probe frozen_old frozen_base all
-#   validate quick
+#   validate quick table3
 # A packing made on the CPU (gpu_inputs/default_packing.npz, carried) spares the GPU the packing run.
 # Each stage logs under $OUT and has its own timeout, so a slow stage cannot cost the others' results.
 export PYTHONPATH=~/site:$PWD:$PYTHONPATH PYTHONUNBUFFERED=1
@@ -98,6 +98,17 @@ PY
     validate) for g in ${VALIDATE_GROUPS:-fluid dem coupling}; do
                 timeout ${VALIDATE_S:-200} $L validate $g --device cuda:0 --json "$OUT/validate_$g.json" 2>&1 \
                   | tee -a "$OUT/validate.log"; done ;;
+    table3) # Table 3 of the source study at 16 and 24 cells/d50, on the CPU-made packings of the
+            # 8 cells/d runs (gpu_inputs/packing_n0XX.npz: scripts/make_packing.py, seed 1); results.json and
+            # the velocity slice of each run under $OUT/table3/; no checkpoints or USD frames
+            for c in ${T3_CPD:-16 24}; do for n in n039 n046; do
+              d=/tmp/t3/${n}_$c; o="$OUT/table3/${n}_$c"; mkdir -p "$o"
+              timeout ${T3_S:-150} $L run permeability_$n --device cuda:0 --out $d --overwrite --quiet \
+                --set domain.cells_per_diameter=$c --set run.max_steps=${T3_STEPS:-120000} \
+                --set run.checkpoint_interval=0 --set run.output_frames=0 \
+                --set particles.source=file --set particles.file=$PWD/gpu_inputs/packing_$n.npz 2>&1 \
+                | tail -4 | tee -a "$OUT/table3.log"
+              cp $d/results.json $d/*.png "$o/" 2>/dev/null; done; done ;;
     quick) timeout 300 $L validate --quick --device cuda:0 --json "$OUT/validate_quick.json" 2>&1 \
              | tee "$OUT/validate_quick.log" ;;
   esac

@@ -204,25 +204,8 @@ class Simulation:
                                        tau=f.tau, rho=f.density_kg_m3)
 
     def _get_packing(self):
-        if self.packing is not None:
-            return self.packing
-        from .packing import Packing, SizeDistribution, pack
-
-        p = self.scene.particles
-        if p.source == "file":
-            self.packing = Packing.load(p.file)
-            return self.packing
-        classes = p.size_classes()
-        if len(classes) == 1:
-            dist = SizeDistribution.uniform(classes[0][0], classes[0][1])
-        else:
-            sizes = [c[1] for c in classes]
-            passing = np.cumsum([c[2] for c in classes]) * 100.0
-            dist = SizeDistribution.from_sieve([classes[0][0]] + sizes, [0.0] + list(passing))
-        self.log(f"packing {p.count} grains to porosity {p.porosity} ...")
-        self.packing = pack(target_porosity=p.porosity, n_particles=p.count, distribution=dist,
-                            lateral=self.scene.domain.lateral, seed=p.seed, device=self.device,
-                            aspect=3.0, floor_margin=1.0, top_margin=1.5, log=self.log)
+        if self.packing is None:
+            self.packing = scene_packing(self.scene, device=self.device, log=self.log)
         return self.packing
 
     def _build_bed(self):
@@ -985,3 +968,23 @@ class Simulation:
             "dem_steps": self.dem_steps,
             "voxelisations": self.psm.voxelisations if self.psm is not None else 0,
         }
+
+
+def scene_packing(scene, device=None, log=None):
+    """The packing a scene asks for: read from ``particles.file``, or deposited by DEM from its size classes."""
+    from .packing import Packing, SizeDistribution, pack
+
+    log = log or (lambda msg: None)
+    p = scene.particles
+    if p.source == "file":
+        return Packing.load(p.file)
+    classes = p.size_classes()
+    if len(classes) == 1:
+        dist = SizeDistribution.uniform(classes[0][0], classes[0][1])
+    else:
+        sizes = [c[1] for c in classes]
+        passing = np.cumsum([c[2] for c in classes]) * 100.0
+        dist = SizeDistribution.from_sieve([classes[0][0]] + sizes, [0.0] + list(passing))
+    log(f"packing {p.count} grains to porosity {p.porosity} ...")
+    return pack(target_porosity=p.porosity, n_particles=p.count, distribution=dist, lateral=scene.domain.lateral,
+                seed=p.seed, device=device, aspect=3.0, floor_margin=1.0, top_margin=1.5, log=log)
