@@ -99,10 +99,11 @@ PY
     validate) for g in ${VALIDATE_GROUPS:-fluid dem coupling}; do
                 timeout ${VALIDATE_S:-200} $L validate $g --device cuda:0 --json "$OUT/validate_$g.json" 2>&1 \
                   | tee -a "$OUT/validate.log"; done ;;
-    table3) # Table 3 of the source study at 16 and 24 cells/d50, on the CPU-made packings of the
+    table3) # Table 3 of the source study at 16 cells/d50 (T3_CPD=24 for the next call: four runs of up to
+            # 150 s each fit one 600 s call, eight do not), on the CPU-made packings of the
             # 8 cells/d runs (gpu_inputs/packing_n0XX.npz: scripts/make_packing.py, seed 1); results.json and
             # the velocity slice of each run under $OUT/table3/; no checkpoints or USD frames
-            for c in ${T3_CPD:-16 24}; do for n in n039 n046; do
+            for c in ${T3_CPD:-16}; do for n in n039 n046; do
               d=/tmp/t3/${n}_$c; o="$OUT/table3/${n}_$c"; mkdir -p "$o"
               timeout ${T3_S:-150} $L run permeability_$n --device cuda:0 --out $d --overwrite --quiet \
                 --set domain.cells_per_diameter=$c --set run.max_steps=${T3_STEPS:-120000} \
