@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from warp_lbmdem.cli import main
+from warp_lbmdem.output import load_checkpoint
 from warp_lbmdem.packing import Packing
 from warp_lbmdem.run import run_scene
 from warp_lbmdem.scene import load_scene
@@ -105,8 +106,12 @@ def test_resume_reaches_same_k(default_run, tmp_path):
               progress=False, packing=packing)
     (part / ".incomplete").write_text("")  # as a killed run leaves it
     # ... then resumed to 400
+    first_wall = load_checkpoint(sorted((part / "checkpoints").glob("step_*.npz"))[-1])[2]["wall_time_s"]
     resumed, _ = run_scene(scene, part, resume=True, progress=False, packing=packing)
     assert resumed.extra["resumed_from_step"] == 200
+    # wall_time_s covers both segments: the first one's time up to its checkpoint plus this one's
+    assert first_wall > 0 and resumed.extra["segment_wall_time_s"] > 0
+    assert resumed.wall_time_s == pytest.approx(first_wall + resumed.extra["segment_wall_time_s"])
     assert resumed.steps == full.steps == 400
     assert resumed.k_m_s == pytest.approx(full.k_m_s, rel=1e-6)
     # the checkpoint holds every lattice cell: the run resumes with the fluid cells stored only

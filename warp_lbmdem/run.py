@@ -142,12 +142,14 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
             sim.packing.save(packing_file)
         folder.write_text("scene.toml", scene_to_toml(scene))
         start_step = 0
+        prior_wall = 0.0  # wall time of the earlier segments up to the checkpoint resumed from
         if resume and sim.fluid_model is not None:
             ck = folder.latest_checkpoint()
             if ck is not None:
-                step, arrays, _ = load_checkpoint(ck)
+                step, arrays, meta = load_checkpoint(ck)
                 _restore(sim, step, arrays)
                 start_step = step
+                prior_wall = float(meta.get("wall_time_s", 0.0))
                 log(f"resumed from {ck.name} (step {step})")
         rp = scene.run
         usd = None
@@ -184,13 +186,16 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
                 write_frame(s)
             ci = rp.checkpoint_interval
             if ci > 0 and s.step_count % ci == 0:
-                folder.save_checkpoint(s.step_count, _checkpoint_arrays(s), {"scene": scene.name})
+                folder.save_checkpoint(s.step_count, _checkpoint_arrays(s),
+                                       {"scene": scene.name, "wall_time_s": prior_wall + time.perf_counter() - t0})
 
         results = sim.run(progress=bar, on_check=on_check)
         if bar is not None:
             bar.close()
-        results.wall_time_s = time.perf_counter() - t0
+        segment = time.perf_counter() - t0
+        results.wall_time_s = prior_wall + segment  # over all segments, as if the run had not stopped
         results.extra["resumed_from_step"] = start_step
+        results.extra["segment_wall_time_s"] = segment
         if usd is not None:
             if not usd.time_codes:
                 write_frame(sim)
