@@ -29,7 +29,11 @@ def _check_doc(doc, names):
         for k in ("reference", "measured", "error", "tolerance"):
             assert isinstance(r[k], float), (k, r)
         assert r["reference_source"]
-        assert r["passed"] is (abs(r["error"]) < r["tolerance"])
+        if r["error_kind"] == "lower_bound":  # one-sided: error = bound - measured
+            assert r["error"] == pytest.approx(r["reference"] - r["measured"])
+            assert r["passed"] is (r["error"] < r["tolerance"])
+        else:
+            assert r["passed"] is (abs(r["error"]) < r["tolerance"])
         assert r["device"] == "cpu"
 
 
@@ -107,3 +111,17 @@ def test_validate_whole_quick_set_cpu(tmp_path):
     failed = [r["name"] for r in doc["cases"] if not r["passed"]]
     assert rc == 0, failed
     _check_doc(doc, list(validation.registry()))
+
+
+def test_one_sided_rows():
+    """A lower-bound row (e.g. the fluidised bed's expansion) passes only above its bound; its
+    JSON row holds floats like every other row, and the tolerance-scale hook leaves it alone."""
+    up = validation.row("b", "expansion (d50)", 1.2, 0.5, "bound", 0.0, lower_bound=True)
+    down = validation.row("b", "expansion (d50)", 0.4, 0.5, "bound", 0.0, lower_bound=True)
+    at = validation.row("b", "expansion (d50)", 0.5, 0.5, "bound", 0.0, lower_bound=True)
+    assert up.passed and not down.passed and not at.passed  # strict, like the two-sided rule
+    assert up.error == pytest.approx(-0.7) and down.error == pytest.approx(0.1)
+    d = up.to_dict()
+    assert d["error_kind"] == "lower_bound" and all(isinstance(d[k], float) for k in
+                                                   ("reference", "measured", "error", "tolerance"))
+    assert "one-sided" in validation.format_table([up])

@@ -3,7 +3,6 @@
 Used by ``lbmdem validate`` (registered below) and by ``tests/test_coupled.py``.
 """
 
-import math
 from functools import lru_cache
 
 from .scene import load_scene
@@ -98,6 +97,5 @@ def _fluidization_case(quick, device, precision):
                 settings=f"{sim.scene.domain.cells_per_diameter} cells/d, gradients "
                          f"{[s['gradient_set'] for s in fl['steps']]}"),
             row("fluidization_heave", f"bed expansion at i = {top['gradient_set']} (d50)", top["expansion_d50"],
-                0.0, "heaves above i_c (expansion > 0.5 d50)", math.inf, absolute=True, device=device)]
-    rows[-1].passed = bool(top["expansion_d50"] > 0.5)
+                0.5, "heaves above i_c: expansion > 0.5 d50", 0.0, lower_bound=True, device=device)]
     return rows

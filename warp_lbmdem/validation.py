@@ -12,10 +12,13 @@ case's own precision for fluid cases; ``None`` keeps each case's default.
 
 **Pass rule.** ``|error| < tolerance × tolerance_scale`` (strict).  ``error`` is relative
 (measured / reference − 1) unless the row says ``error_kind = "absolute"`` (measured −
-reference: L2 errors, drifts, convergence orders, porosities).  ``tolerance_scale`` (argument
-of :func:`run_cases`, hidden CLI option ``--tolerance-scale``, or environment variable
-``LBMDEM_VALIDATE_TOLERANCE_SCALE``) exists so that a test can prove the command fails: 0
-makes every row fail.
+reference: L2 errors, drifts, convergence orders, porosities).  A one-sided row
+(``error_kind = "lower_bound"``: the reference is a bound the measured value must exceed, e.g.
+the fluidised bed's expansion) has ``error = reference − measured`` (the shortfall, negative
+when the bound is passed) and passes when ``error < tolerance`` (0: strictly above the bound).
+``tolerance_scale`` (argument of :func:`run_cases`, hidden CLI option ``--tolerance-scale``, or
+environment variable ``LBMDEM_VALIDATE_TOLERANCE_SCALE``) exists so that a test can prove the
+command fails: 0 makes every two-sided row fail; it leaves one-sided rows as they are.
 
 **Adding a case** (e.g. the settling sphere and fluidisation onset, listed in :data:`PLANNED`)::
 
@@ -62,13 +65,14 @@ class CaseResult:
     reference: float
     reference_source: str  # where the reference comes from (formula, paper, table)
     measured: float
-    error: float  # relative (measured/reference - 1) or absolute (measured - reference), see error_kind
+    error: float  # relative (measured/reference - 1), absolute (measured - reference) or lower_bound
+    #               (reference - measured), see error_kind
     tolerance: float
     passed: bool
     wall_s: float = 0.0  # wall time of the run that produced this row (rows of one run share it)
     device: str = ""
     case: str = ""  # registry name (filled in by the runner)
-    error_kind: str = "relative"
+    error_kind: str = "relative"  # "relative", "absolute" or "lower_bound"
     settings: str = ""  # resolution, precision, parameters
     note: str = ""  # e.g. the exception that made a case fail
     case_wall_s: float = 0.0  # wall time of the whole case (filled in by the runner)
@@ -81,19 +85,28 @@ class CaseResult:
         return d
 
 
-def row(name, quantity, measured, reference, source, tolerance, *, absolute=False, device="", settings="",
-        note=""):
-    """A CaseResult with its error and pass flag computed (relative unless ``absolute``)."""
+def row_passes(error, tolerance, error_kind):
+    """The pass rule (module docstring): two-sided ``|error| < tolerance``, one-sided ``error < tolerance``."""
+    if not (math.isfinite(error) and math.isfinite(tolerance)):
+        return False
+    return bool(error < tolerance if error_kind == "lower_bound" else abs(error) < tolerance)
+
+
+def row(name, quantity, measured, reference, source, tolerance, *, absolute=False, lower_bound=False, device="",
+        settings="", note=""):
+    """A CaseResult with its error and pass flag computed: relative unless ``absolute``; with
+    ``lower_bound``, one-sided (measured must exceed the reference by more than −tolerance)."""
     measured = float(measured)
     reference = float(reference)
-    if absolute:
-        err = measured - reference
+    if lower_bound:
+        kind, err = "lower_bound", reference - measured
+    elif absolute:
+        kind, err = "absolute", measured - reference
     else:
-        err = measured / reference - 1.0 if reference != 0.0 else math.inf
-    ok = bool(math.isfinite(err) and abs(err) < tolerance)
+        kind, err = "relative", (measured / reference - 1.0 if reference != 0.0 else math.inf)
     return CaseResult(name=name, quantity=quantity, reference=reference, reference_source=source, measured=measured,
-                      error=float(err), tolerance=float(tolerance), passed=ok, device=str(device),
-                      error_kind="absolute" if absolute else "relative", settings=settings, note=note)
+                      error=float(err), tolerance=float(tolerance), passed=row_passes(err, tolerance, kind),
+                      device=str(device), error_kind=kind, settings=settings, note=note)
 
 
 @dataclass
@@ -192,9 +205,9 @@ def run_cases(names=None, quick=True, device=None, precision=None, tolerance_sca
             r.case_wall_s = wall
             if not r.wall_s:
                 r.wall_s = wall
-            if scale != 1.0 and math.isfinite(r.tolerance):
+            if scale != 1.0 and math.isfinite(r.tolerance) and r.error_kind != "lower_bound":
                 r.tolerance *= scale
-                r.passed = bool(math.isfinite(r.error) and abs(r.error) < r.tolerance)
+                r.passed = row_passes(r.error, r.tolerance, r.error_kind)
         if log:
             log(f"{c.name}: {'pass' if all(r.passed for r in rows) else 'FAIL'} ({wall:.1f} s)")
         results.extend(rows)
@@ -231,7 +244,8 @@ def format_table(results, markdown=False):
     body = []
     for r in results:
         tol = ("—" if not math.isfinite(r.tolerance) else
-               (f"{100 * r.tolerance:.3g} %" if r.error_kind == "relative" else f"{r.tolerance:.3g}"))
+               f"{100 * r.tolerance:.3g} %" if r.error_kind == "relative" else
+               f"< {r.tolerance:.3g} (one-sided)" if r.error_kind == "lower_bound" else f"{r.tolerance:.3g}")
         ref = f"{_fmt(r.reference)} ({r.reference_source})" if r.reference_source else _fmt(r.reference)
         body.append([r.name, r.quantity + (f" — {r.note}" if r.note else ""), ref, _fmt(r.measured),
                      _fmt(r.error, r.error_kind), tol, "pass" if r.passed else "FAIL", f"{r.wall_s:.1f}", r.device,
