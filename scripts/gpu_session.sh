@@ -69,8 +69,9 @@ PY
              # fluid cells only (one row each, the same packing and empty box), then both storages'
              # populations compared bit for bit after the same steps on this device
              timeout ${STORAGE_S:-200} $L bench coupled --bed frozen --cells-per-diameter ${FROZEN_CPD:-36} \
-               --storage lattice,fluid --device cuda:0 --json $PK 2>>"$OUT/storage.err" | tee "$OUT/storage.json"
-             # (STORAGE_CHECK=0 / STORAGE_RANK1=0 skip the bit-for-bit check / the older tree's row)
+               --storage ${STORAGE_LIST:-lattice,fluid} --device cuda:0 --json $PK 2>>"$OUT/storage.err" | tee "$OUT/storage.json"
+             # (STORAGE_LIST=fluid: the fluid row only, with its own empty box, for the shortest call;
+             # STORAGE_CHECK=0 / STORAGE_RANK1=0 skip the bit-for-bit check / the older tree's row)
              [ "${STORAGE_CHECK:-1}" = 1 ] && timeout 120 python3 scripts/gpu_fluid_storage.py cuda:0 12 40 ${STORAGE_PRECISIONS:-fp32,fp16} 2>>"$OUT/storage.err" | tee "$OUT/storage_check.txt"
              # the fluid row with an older tree's kernel (gpu_inputs/fs_rank1: `git archive 9365bd0
              # warp_lbmdem kernels scenes`, one rank lookup per pulled node) on the same card
