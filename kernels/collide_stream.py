@@ -161,14 +161,10 @@ def _src(q, a):
     return -E[q][a]
 
 
-# the x-rows a D3Q19 pull reads (source offsets on y and z; fluid storage loads one word per row)
-# and the row of each direction
-PULL_ROWS = sorted({(-E[q][1], -E[q][2]) for q in range(1, Q)})
-ROW_OF = [PULL_ROWS.index((-E[q][1], -E[q][2])) if q else -1 for q in range(Q)]
 # e_q + 1 of every direction in 2-bit fields, one word per axis (a direction picked at run time)
 E_BITS = [sum((E[q][a] + 1) << (2 * q) for q in range(Q)) for a in range(3)]
-# a fluid-storage row word (lbm.FluidLayout): a 34-bit window of fluid bits, the prefix count above
-ROW_PREFIX_SHIFT = 34
+# a fluid-storage row word (lbm.FluidLayout): 32 fluid bits, the count of fluid cells before them above
+ROW_PREFIX_SHIFT = 32
 
 
 @lru_cache(maxsize=None)
@@ -179,8 +175,6 @@ def make_step_kernel(cfg: StepConfig):
     V3 = wp.types.vector(length=3, dtype=C)
     V4 = wp.types.vector(length=4, dtype=C)
     V2 = wp.types.vector(length=2, dtype=C)
-    RowRanks = wp.types.vector(length=len(PULL_ROWS), dtype=wp.int32)
-    RowBits = wp.types.vector(length=len(PULL_ROWS), dtype=wp.uint32)
     TRT = cfg.collision == "trt"
     PX, PY, PZ = (bool(p) for p in cfg.periodic)
     BCA = cfg.bc_axis
@@ -382,7 +376,6 @@ def make_step_kernel(cfg: StepConfig):
         inv_nxy: float,
         cell_eps: wp.array(dtype=wp.float32),
         row_words: wp.array(dtype=wp.uint64),
-        row_counts: wp.array(dtype=wp.int32),
         words_per_row: int,
     ):
         t = wp.tid()
@@ -493,52 +486,6 @@ def make_step_kernel(cfg: StepConfig):
         oz_m = (zm - z) * nxy
         oz_p = (zp - z) * nxy
 
-        # fluid storage: one word per pulled row (FluidLayout) gives the columns of its nodes
-        # x - 1, x, x + 1 (rank = prefix + popc of the fluid bits before x; x ∓ 1 are one fluid
-        # cell off) and their three fluid bits (the word's guards cover x ∓ 1 in the next words)
-        rank_m = RowRanks()
-        rank_0 = RowRanks()
-        rank_p = RowRanks()
-        row_bits = RowBits()
-        if wp.static(FS):
-            rw_b = x & 31
-            rw_x = x >> 5
-            rw_below = (wp.uint32(1) << wp.uint32(rw_b)) - wp.uint32(1)
-            rw_last = nx - 1
-            for rw in range(wp.static(len(PULL_ROWS))):
-                rw_y = y
-                rw_z = z
-                if wp.static(PULL_ROWS[rw][0] == -1):
-                    rw_y = ym
-                if wp.static(PULL_ROWS[rw][0] == 1):
-                    rw_y = yp
-                if wp.static(PULL_ROWS[rw][1] == -1):
-                    rw_z = zm
-                if wp.static(PULL_ROWS[rw][1] == 1):
-                    rw_z = zp
-                if wp.static(not PY and PULL_ROWS[rw][0] != 0):
-                    rw_y = wp.max(rw_y, 0)
-                if wp.static(not PZ and PULL_ROWS[rw][1] != 0):
-                    rw_z = wp.max(rw_z, 0)
-                rw_row = rw_z * ny + rw_y
-                rw_word = row_words[rw_row * words_per_row + rw_x]
-                rw_bits = wp.uint32((rw_word >> wp.uint64(rw_b)) & wp.uint64(7))
-                rw_r0 = wp.int32(rw_word >> wp.uint64(wp.static(ROW_PREFIX_SHIFT))) + wp.bit_count(
-                    wp.uint32((rw_word >> wp.uint64(1)) & wp.uint64(0xFFFFFFFF)) & rw_below)
-                rw_rm = rw_r0 - wp.int32(rw_bits & wp.uint32(1))
-                rw_rp = rw_r0 + wp.int32((rw_bits >> wp.uint32(1)) & wp.uint32(1))
-                if wp.static(PX):
-                    # across the periodic wrap of x the node is at the other end of its row, one
-                    # row's fluid count further off (the guard bits are the wrapped cells')
-                    if x == 0 or x == rw_last:
-                        rw_n = row_counts[rw_row]
-                        rw_rm = wp.where(x == 0, rw_rm + rw_n, rw_rm)
-                        rw_rp = wp.where(x == rw_last, rw_rp - rw_n, rw_rp)
-                rank_m[rw] = rw_rm
-                rank_0[rw] = rw_r0
-                rank_p[rw] = rw_rp
-                row_bits[rw] = rw_bits
-
         g = V19()
         mem = V3()
         solid_node = int(-1)  # (with forces) a bounce-back node this cell's links hit, lattice index
@@ -609,18 +556,28 @@ def make_step_kernel(cfg: StepConfig):
                 if wp.static(FS):
                     nbr = me
                 if wp.static(FS and q != 0):
-                    # the pulled node's column and whether it is fluid, from its row's word (a clear
-                    # bit is a solid node: bounce-back).  Outside a non-periodic axis (a wall,
-                    # already a bounce, or a Zou-He face's unknown population) the bit is the
-                    # clear guard or that of a clamped row, and the column is dropped.
-                    if wp.static(_src(q, 0) == -1):
-                        nbr = rank_m[wp.static(ROW_OF[q])]
-                    if wp.static(_src(q, 0) == 0):
-                        nbr = rank_0[wp.static(ROW_OF[q])]
-                    if wp.static(_src(q, 0) == 1):
-                        nbr = rank_p[wp.static(ROW_OF[q])]
-                    bit = (row_bits[wp.static(ROW_OF[q])] >> wp.uint32(wp.static(_src(q, 0) + 1))) & wp.uint32(1)
-                    bounce = bounce or (bit == wp.uint32(0) and not unknown)
+                    # the pulled node's column: its rank among the fluid cells, from its row's
+                    # fluid bitmask word and the fluid cells before that word; a clear bit is a
+                    # solid node (bounce-back).  Outside a non-periodic axis (a wall, already a
+                    # bounce, or a Zou-He face's unknown population) the clamped coordinates give
+                    # a word that is read and dropped.  One 8-byte load per pulled node: on the
+                    # H200 this beats one word per pulled row (docs/performance.md entry 26: 0.348
+                    # against 0.403 ms a step, default bed at 36 cells/d), whose ranks stay live.
+                    cx = sx
+                    cy = sy
+                    cz = sz
+                    if wp.static(not PX and E[q][0] != 0):
+                        cx = wp.max(sx, 0)
+                    if wp.static(not PY and E[q][1] != 0):
+                        cy = wp.max(sy, 0)
+                    if wp.static(not PZ and E[q][2] != 0):
+                        cz = wp.max(sz, 0)
+                    word = row_words[(cz * ny + cy) * words_per_row + (cx >> 5)]
+                    mw = wp.uint32(word & wp.uint64(0xFFFFFFFF))
+                    bit = wp.uint32(1) << wp.uint32(cx & 31)
+                    bounce = bounce or ((mw & bit) == wp.uint32(0) and not unknown)
+                    nbr = wp.int32(word >> wp.uint64(wp.static(ROW_PREFIX_SHIFT))) + wp.bit_count(
+                        mw & (bit - wp.uint32(1)))
                 if wp.static(SOLID and q != 0 and not FS):
                     if wp.static(MASK):
                         if wp.static(BSLOT):

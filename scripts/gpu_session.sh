@@ -9,7 +9,7 @@ export PYTHONPATH=~/site:$PWD:$PYTHONPATH PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 L="python3 -m warp_lbmdem.cli"
 PK=""; [ -f gpu_inputs/default_packing.npz ] && PK="--packing gpu_inputs/default_packing.npz"
-# "next": what the open targets need first (docs/performance.md "Not done yet"): fp16/fp32 256³ and
+# "next" (an older plan, docs/performance.md "Status of the GPU targets" has the current one): fp16/fp32 256³ and
 # the frozen bed, where the frozen step's time goes, and the same figures from the tree before
 # entries 15–17 (gpu_inputs/base, `git archive 81430bf warp_lbmdem kernels scenes`) on the same card
 args=()
@@ -103,8 +103,9 @@ PY
     table3) # Table 3 of the source study at 16 cells/d50 (T3_CPD=24 for the next call: four runs of up to
             # 150 s each fit one 600 s call, eight do not), on the CPU-made packings of the
             # 8 cells/d runs (gpu_inputs/packing_n0XX.npz: scripts/make_packing.py, seed 1); results.json and
-            # the velocity slice of each run under $OUT/table3/; no checkpoints or USD frames
-            for c in ${T3_CPD:-16}; do for n in n039 n046; do
+            # the velocity slice of each run under $OUT/table3/; no checkpoints or USD frames;
+            # T3_N picks the cases (default "n039 n046"), T3_S the limit per run (32 cells/d: ~100-165 s on an H200)
+            for c in ${T3_CPD:-16}; do for n in ${T3_N:-n039 n046}; do
               d=/tmp/t3/${n}_$c; o="$OUT/table3/${n}_$c"; mkdir -p "$o"
               timeout ${T3_S:-150} $L run permeability_$n --device cuda:0 --out $d --overwrite --quiet \
                 --set domain.cells_per_diameter=$c --set run.max_steps=${T3_STEPS:-120000} \

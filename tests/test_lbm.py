@@ -199,36 +199,31 @@ def test_fluid_storage_matches_the_lattice_storage(precision):
 
 def test_fluid_layout_columns_and_bad_storage():
     """The layout's row words give each fluid cell its column (rank in lattice order) and say which
-    cells are solid, on a row longer than one 32-bit word, with guard bits for the row neighbours
-    beyond a word (and across a periodic wrap) and each row's fluid count; a model without fixed solids, or with
-    moving ones, has no fluid storage."""
+    cells are solid, on a row longer than one 32-bit word (the last word part padding); a model
+    without fixed solids, or with moving ones, has no fluid storage."""
     from warp_lbmdem.errors import SceneError
+    from warp_lbmdem.kernels.collide_stream import ROW_PREFIX_SHIFT
 
     rng = np.random.default_rng(1)
     solid = rng.random((3, 4, 70)) < 0.4
     flat = solid.reshape(-1)
     ranks = np.cumsum(~flat) - 1
-    for periodic_x in (False, True):
-        lay = lbm.FluidLayout(solid, "cpu", periodic_x=periodic_x)
-        assert lay.words == 3 and lay.count == int((~solid).sum())
-        words = lay.row_words.numpy()
-        np.testing.assert_array_equal(lay.row_counts.numpy(), (~solid).sum(axis=2).reshape(-1))
-        cells = list(rng.integers(0, solid.size, size=300)) + [np.ravel_multi_index((1, 2, x), solid.shape)
-                                                               for x in (0, 31, 32, 63, 64, 69)]
-        for cell in cells:
-            z, y, x = np.unravel_index(cell, solid.shape)
-            w = int(words[(z * 4 + y) * 3 + x // 32])
-            window, prefix = w & (2**34 - 1), w >> 34
-            mask = window >> 1 & 0xFFFFFFFF
-            assert bool(mask >> (x % 32) & 1) == (not flat[cell])
-            assert int(lay.mask_numpy[(z * 4 + y) * 3 + x // 32]) == mask & ~(1 << 6 if x // 32 == 2 else 0)
-            # the guards: the row neighbours' bits; past the row's ends clear, or across the wrap
-            for dx in (-1, 1):
-                xn = (x + dx) % 70 if periodic_x else x + dx
-                assert bool(window >> (x % 32 + 1 + dx) & 1) == (0 <= xn < 70 and not solid[z, y, xn])
-            if not flat[cell]:
-                assert prefix + bin(mask & ((1 << (x % 32)) - 1)).count("1") == ranks[cell]
-                assert lay.cells_numpy[ranks[cell]] == cell
+    lay = lbm.FluidLayout(solid, "cpu")
+    assert lay.words == 3 and lay.count == int((~solid).sum())
+    words = lay.row_words.numpy()
+    cells = list(rng.integers(0, solid.size, size=300)) + [np.ravel_multi_index((1, 2, x), solid.shape)
+                                                           for x in (0, 31, 32, 63, 64, 69)]
+    for cell in cells:
+        z, y, x = np.unravel_index(cell, solid.shape)
+        w = int(words[(z * 4 + y) * 3 + x // 32])
+        mask, prefix = w & 0xFFFFFFFF, w >> ROW_PREFIX_SHIFT
+        assert int(lay.mask_numpy[(z * 4 + y) * 3 + x // 32]) == mask
+        assert bool(mask >> (x % 32) & 1) == (not flat[cell])
+        if x // 32 == 2:
+            assert mask >> 6 == 0  # padding past x = 69 is never fluid
+        if not flat[cell]:
+            assert prefix + bin(mask & ((1 << (x % 32)) - 1)).count("1") == ranks[cell]
+            assert lay.cells_numpy[ranks[cell]] == cell
     with pytest.raises(SceneError, match="fixed solid flags"):
         FluidSolver(FluidModel(shape=(8, 8, 8), storage="fluid", device="cpu"))
     with pytest.raises(SceneError, match="moving_solids"):

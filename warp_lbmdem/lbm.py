@@ -63,23 +63,14 @@ class FluidLayout:
     Column r of f holds the r-th fluid (not solid) cell in lattice order, ``cells[r]`` its lattice
     index, so the solid cells of a frozen bed take no memory and share no memory sector with a
     fluid cell.  The step finds a pulled node's column from one 64-bit word per 32 cells of an
-    x-row (rows = ny·nz, ``words`` = ceil(nx / 32) words a row) in ``row_words``:
-
-    * bits 1–32: bit 1 + x % 32 of word x // 32 is set where the cell is fluid (``mask``);
-    * bit 0 and bit 33 (guards): the same for the cells just before and just after the word's 32
-      cells on its row; at the row's ends, clear, or with ``periodic_x`` those of the cells
-      across the wrap (x = nx − 1 before x = 0, and x = 0 after x = nx − 1, in the padding bit
-      after it when nx is not a multiple of 32);
-    * bits 34–63: ``prefix``, the fluid cells of the lattice before the word.
-
-    The column of a fluid cell x is prefix + popc(mask & (bit − 1)); its row neighbours x ∓ 1 are
-    at that column − fluid(x − 1) and + fluid(x), whose bits the same word holds: the step loads
-    one word per pulled row (9 for D3Q19's 18 pulled nodes) and a clear bit is a solid node.
-    Across a periodic wrap the column is one row's fluid count (``row_counts``) further off.
-    8 bytes per 32 cells (3.4 MB at 36 cells/d: cache resident on a GPU).
+    x-row (rows = ny·nz, ``words`` = ceil(nx / 32) words a row) in ``row_words``: the low half
+    ``mask`` has bit x % 32 of word x // 32 set where the cell is fluid, the high half ``prefix``
+    (from bit ``ROW_PREFIX_SHIFT``) counts the fluid cells of the lattice before that word:
+    column = prefix + popc(mask & (bit − 1)); a clear bit is a solid node.  8 bytes per 32 cells
+    (3.4 MB at 36 cells/d: cache resident on a GPU); one load per pulled node.
     """
 
-    def __init__(self, solid, device, periodic_x=False):
+    def __init__(self, solid, device):
         solid = np.asarray(solid, dtype=bool)
         nz, ny, nx = solid.shape
         fluid = ~solid.reshape(nz * ny, nx)
@@ -87,30 +78,20 @@ class FluidLayout:
         self.count = int(len(self.cells_numpy))
         self.cell_count = int(solid.size)
         self.words = (nx + 31) // 32
-        # a row padded with one clear cell before and after its words: word w's 34-bit window is
-        # padded cells 32 w ... 32 w + 33 (cell x at padded index x + 1)
-        padded = np.zeros((nz * ny, self.words * 32 + 2), dtype=bool)
-        padded[:, 1:nx + 1] = fluid
-        cells = padded[:, 1:32 * self.words + 1].reshape(-1, 32)  # each word's 32 cells
-        self.mask_numpy = np.packbits(cells, axis=1, bitorder="little").view("<u4").reshape(-1).copy()
-        counts = cells.sum(axis=1)
-        if periodic_x:  # the guards across the wrap
-            padded[:, 0] = fluid[:, nx - 1]
-            padded[:, nx + 1] = fluid[:, 0]
-        window = np.zeros((nz * ny, self.words), dtype=np.uint64)
-        for i in range(34):
-            window |= padded[:, i:i + 32 * self.words:32].astype(np.uint64) << np.uint64(i)
+        padded = np.zeros((nz * ny, self.words * 32), dtype=bool)
+        padded[:, :nx] = fluid
+        self.mask_numpy = np.packbits(padded, axis=1, bitorder="little").view("<u4").reshape(-1).copy()
+        counts = padded.reshape(nz * ny * self.words, 32).sum(axis=1)
         prefix = np.zeros(len(counts), dtype=np.int64)
         np.cumsum(counts[:-1], out=prefix[1:])
-        if self.count >= 2**(64 - ROW_PREFIX_SHIFT):
-            raise SceneError(f"storage='fluid' indexes at most 2^{64 - ROW_PREFIX_SHIFT} - 1 fluid cells, "
-                             f"got {self.count}")
+        limit = min(2**31, 2**(64 - ROW_PREFIX_SHIFT))  # the column is an int32
+        if self.count >= limit:
+            raise SceneError(f"storage='fluid' indexes at most {limit - 1} fluid cells, got {self.count}")
         self.cells = wp.array(self.cells_numpy if self.count else np.zeros(1, np.int32), dtype=wp.int32,
                               device=device)
         self.prefix_numpy = prefix.astype(np.int32)
-        self.row_words = wp.array(window.reshape(-1) | (prefix.astype(np.uint64) << np.uint64(ROW_PREFIX_SHIFT)),
+        self.row_words = wp.array(self.mask_numpy.astype(np.uint64) | (prefix.astype(np.uint64) << np.uint64(ROW_PREFIX_SHIFT)),
                                   dtype=wp.uint64, device=device)
-        self.row_counts = wp.array(fluid.sum(axis=1).astype(np.int32), dtype=wp.int32, device=device)
 
     @property
     def columns(self) -> int:
@@ -247,7 +228,7 @@ class FluidModel:
             raise SceneError("storage='fluid' needs the fixed solid flags (solid= or set_solid) before a state "
                              "or solver is built")
         if self._layout is None:
-            self._layout = FluidLayout(self.solid, self.device, periodic_x=bool(self.periodic[0]))
+            self._layout = FluidLayout(self.solid, self.device)
         return self._layout
 
     @property
@@ -476,7 +457,6 @@ class FluidSolver:
         self._link_mask = wp.zeros(1, dtype=wp.uint32, device=d)
         self._active = wp.zeros(1, dtype=wp.int32, device=d)
         self._row_words = wp.zeros(1, dtype=wp.uint64, device=d)
-        self._row_counts = wp.zeros(1, dtype=wp.int32, device=d)
         self._words_per_row = 0
         self._eps_columns = {}  # fluid storage: id(psm) -> [epoch, ε per column]
         if fluid_storage:
@@ -484,7 +464,7 @@ class FluidSolver:
             lay = model.layout
             self._active = lay.cells
             self._n_active = lay.count
-            self._row_words, self._row_counts, self._words_per_row = lay.row_words, lay.row_counts, lay.words
+            self._row_words, self._words_per_row = lay.row_words, lay.words
         elif mask:
             nx, ny, nz = model.shape
             p = model.periodic
@@ -548,7 +528,6 @@ class FluidSolver:
             float(np.float32(1.0 / (nx * ny))),
             self._cell_eps(p),
             self._row_words,
-            self._row_counts,
             self._words_per_row,
         ]
 
