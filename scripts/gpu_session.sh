@@ -71,14 +71,8 @@ PY
              timeout ${STORAGE_S:-200} $L bench coupled --bed frozen --cells-per-diameter ${FROZEN_CPD:-36} \
                --storage ${STORAGE_LIST:-lattice,fluid} --device cuda:0 --json $PK 2>>"$OUT/storage.err" | tee "$OUT/storage.json"
              # (STORAGE_LIST=fluid: the fluid row only, with its own empty box, for the shortest call;
-             # STORAGE_CHECK=0 / STORAGE_RANK1=0 skip the bit-for-bit check / the older tree's row)
-             [ "${STORAGE_CHECK:-1}" = 1 ] && timeout 120 python3 scripts/gpu_fluid_storage.py cuda:0 12 40 ${STORAGE_PRECISIONS:-fp32,fp16} 2>>"$OUT/storage.err" | tee "$OUT/storage_check.txt"
-             # the fluid row with an older tree's kernel (gpu_inputs/fs_rank1: `git archive 9365bd0
-             # warp_lbmdem kernels scenes`, one rank lookup per pulled node) on the same card
-             [ "${STORAGE_RANK1:-1}" = 1 ] && [ -d gpu_inputs/fs_rank1 ] && ( cd gpu_inputs/fs_rank1 && export PYTHONPATH=~/site:$PWD
-               timeout ${STORAGE_S:-200} $L bench coupled --bed frozen --cells-per-diameter ${FROZEN_CPD:-36} \
-                 --storage fluid --device cuda:0 --json --packing ../default_packing.npz ) 2>>"$OUT/storage.err" \
-               | tee "$OUT/storage_rank1.json" ;;
+             # STORAGE_CHECK=0 skips the bit-for-bit check; an older tree's kernel on the same card: frozen_old)
+             [ "${STORAGE_CHECK:-1}" = 1 ] && timeout 120 python3 scripts/gpu_fluid_storage.py cuda:0 12 40 ${STORAGE_PRECISIONS:-fp32,fp16} 2>>"$OUT/storage.err" | tee "$OUT/storage_check.txt" ;;
     probe) timeout ${PROBE_S:-300} python3 scripts/gpu_frozen_probe.py ${FROZEN_CPD:-36} cuda:0 2>&1 | grep '^{' \
              | tee "$OUT/frozen_probe.txt" ;;
     experiments) timeout ${EXP_S:-120} python3 scripts/gpu_experiments.py 256 2>&1 | grep '^{' | tee "$OUT/experiments.txt" ;;

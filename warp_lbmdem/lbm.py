@@ -80,7 +80,7 @@ class FluidLayout:
         self.words = (nx + 31) // 32
         padded = np.zeros((nz * ny, self.words * 32), dtype=bool)
         padded[:, :nx] = fluid
-        self.mask_numpy = np.packbits(padded, axis=1, bitorder="little").view("<u4").reshape(-1).copy()
+        self.mask_numpy = np.packbits(padded, axis=1, bitorder="little").view("<u4").reshape(-1)
         counts = padded.reshape(nz * ny * self.words, 32).sum(axis=1)
         prefix = np.zeros(len(counts), dtype=np.int64)
         np.cumsum(counts[:-1], out=prefix[1:])
@@ -89,7 +89,6 @@ class FluidLayout:
             raise SceneError(f"storage='fluid' indexes at most {limit - 1} fluid cells, got {self.count}")
         self.cells = wp.array(self.cells_numpy if self.count else np.zeros(1, np.int32), dtype=wp.int32,
                               device=device)
-        self.prefix_numpy = prefix.astype(np.int32)
         self.row_words = wp.array(self.mask_numpy.astype(np.uint64) | (prefix.astype(np.uint64) << np.uint64(ROW_PREFIX_SHIFT)),
                                   dtype=wp.uint64, device=device)
 
