@@ -104,3 +104,23 @@ def test_pack_1000_grains_to_target(target):
     p = pack(target, n_particles=1000, tolerance=0.005, seed=0, device="cpu")
     assert p.porosity == pytest.approx(target, abs=0.005)
     assert p.parameters["max_overlap"] < 0.03
+
+
+def test_unpackable_count_is_refused_before_any_dem_step(monkeypatch):
+    """Issue 41 item 12: a bed too shallow for its measurement region is refused up front (it had run
+    ~70 s of DEM first), naming particles.count and the count it needs; the estimate matches a
+    deposited bed (200 grains: 1.27 d_max estimated, 1.3 d_max deposited)."""
+    from warp_lbmdem import packing
+    from warp_lbmdem.errors import SceneError
+    from warp_lbmdem.packing import SizeDistribution, bed_depth_estimate, min_packable_count
+    from warp_lbmdem.scene import load_scene
+    from warp_lbmdem.simulation import scene_packing
+
+    d = SizeDistribution.wentworth_coarse_sand()
+    shape = dict(aspect=3.0, floor_margin=1.0, top_margin=1.5)
+    assert bed_depth_estimate(200, d, 0.4, **shape)[2] == pytest.approx(1.3, abs=0.1)
+    need = min_packable_count(d, 0.4, 2.0, **shape)
+    assert bed_depth_estimate(need, d, 0.4, **shape)[2] >= 2.0 > bed_depth_estimate(need - 1, d, 0.4, **shape)[2]
+    monkeypatch.setattr(packing, "pack", lambda *a, **k: pytest.fail("a deposition was started"))
+    with pytest.raises(SceneError, match=rf"particles.count = 200 .* set particles.count ≥ {need}"):
+        scene_packing(load_scene("default", overrides=["particles.count=200", "particles.seed=0"]), device="cpu")

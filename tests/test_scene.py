@@ -85,7 +85,9 @@ def test_scene_values_match_their_purpose():
 def test_defaults_from_an_empty_file(tmp_path):
     s = load_scene(write(tmp_path, "", "empty.toml"))
     for key, f in SCHEMA.items():
-        if key != "scene.name":
+        if key == "flow.driver":  # "auto" resolves to the kind's driver
+            assert s.get(key) == "pressure"
+        elif key != "scene.name":
             assert s.get(key) == f.default, key
     assert s.name == "empty"
     assert s.fluid.tau == 0.8 and s.fluid.collision == "trt" and s.domain.flow_axis == "z"
@@ -137,7 +139,14 @@ def test_d50_from_sieve_curve():
         ("[particles]\nsieve_sizes_m = [0.9e-3, 0.7e-3]\nsieve_mass_fractions = [0.5, 0.5]\n", "particles.sieve_sizes_m", "increasing"),
         ("[particles]\nsieve_sizes_m = [0.7e-3]\n", "particles.sieve_sizes_m", "sieve_mass_fractions"),
         ("[run]\nmin_steps = 10\nmax_steps = 5\n", "run.min_steps", "≤ run.max_steps"),
-        ("[flow]\ndriver = 'velocity'\n", "flow.velocity_m_s", "required"),
+        ("[flow]\ndriver = 'velocity'\n", "flow.driver", "must be one of 'auto', 'pressure', 'body_force'"),
+        ("[flow]\ndriver = 'body_force'\n", "flow.driver", "not implemented for scene.kind = 'permeability'"),
+        ("[scene]\nkind = 'fluidization'\n[flow]\ndriver = 'body_force'\n", "flow.driver", "'pressure'"),
+        ("[scene]\nkind = 'sphere_array'\n[particles]\nsolid_fraction = 0.1\nradius_m = 1e-3\n[domain]\n"
+         "lateral = 'periodic'\n[flow]\ndriver = 'pressure'\n", "flow.driver", "'body_force'"),
+        ("[scene]\nkind = 'settling_sphere'\n[particles]\nradius_m = 1e-4\n[domain]\nsize_m = [1e-3, 1e-3, 2e-3]\n"
+         "[flow]\ndriver = 'pressure'\n", "flow.driver", "no imposed flow"),
+        ("[flow]\nvelocity_m_s = 0.01\n", "flow.velocity_m_s", "no longer accepted"),
         ("[scene]\nkind = 'sphere_array'\n", "particles.solid_fraction", "required"),
         ("[scene]\nkind = 'settling_sphere'\n[particles]\nradius_m = 1e-3\n", "domain.size_m", "required"),
         ("[scene]\nkind = 'fluidization'\n[flow]\ndirection = 'backward'\n", "flow.direction", "upward"),
@@ -159,6 +168,19 @@ def test_mistakes_name_the_key(tmp_path, text, key, fragment):
 def test_unknown_key_suggests_the_right_one(tmp_path):
     with pytest.raises(SceneError, match="Did you mean 'domain.cells_per_diameter'"):
         load_scene(write(tmp_path, "[domain]\ncels_per_diameter = 8\n"))
+
+
+def test_driver_auto_resolves_to_the_kind_s_driver(tmp_path):
+    assert load_scene("default").flow.driver == "pressure"
+    sa = load_scene(write(tmp_path, "[scene]\nkind = 'sphere_array'\n[particles]\nsolid_fraction = 0.1\n"
+                                    "radius_m = 1e-3\n[domain]\nlateral = 'periodic'\n"))
+    assert sa.flow.driver == "body_force"
+
+
+def test_a_section_given_as_a_key_is_named_as_a_section():
+    with pytest.raises(SceneError, match="'fluid' is a section, not a key: give a key inside it, e.g. 'fluid.") as err:
+        load_scene("default", overrides=["fluid=3"])
+    assert "Did you mean" not in str(err.value)
 
 
 def test_unreadable_files(tmp_path):

@@ -159,7 +159,24 @@ def main(argv=None):
         print(f"lbmdem: error: {e}", file=sys.stderr)
         return EXIT_OTHER
     except KeyboardInterrupt:
-        print("lbmdem: interrupted", file=sys.stderr)
+        # on its own line (a progress bar may hold the current one)
+        print("\nlbmdem: interrupted; `lbmdem run ... --resume` with the same --out continues from the last "
+              "checkpoint (run.checkpoint_interval)" if args.command == "run" else "\nlbmdem: interrupted",
+              file=sys.stderr)
+        return EXIT_OTHER
+    except OSError as e:  # the disk or the folder failed under a run (full, turned read-only, removed)
+        if args.debug:
+            raise
+        where = f" '{e.filename}'" if e.filename else ""
+        print(f"lbmdem: error: cannot read or write{where}: {e.strerror or e}. Files written before stay as they "
+              f"are (each is written whole or not at all); a run can continue with --resume once the folder is "
+              f"writable", file=sys.stderr)
+        return EXIT_OTHER
+    except Exception as e:  # a defect of this program: say so, without a traceback unless --debug
+        if args.debug:
+            raise
+        print(f"lbmdem: internal error: {type(e).__name__}: {e} (please report it; --debug shows the traceback)",
+              file=sys.stderr)
         return EXIT_OTHER
 
 

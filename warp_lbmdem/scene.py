@@ -196,7 +196,7 @@ _FIELDS = [
     # [particles]
     _enum("particles.source", ("generate", "file"), "Generate the packing by DEM, or read positions and radii from an .npz file."),
     _str("particles.file", None, "Packing file (.npz with 'positions' (N,3) m and 'radii' (N,) m); required when source = \"file\". Relative paths are relative to the scene file."),
-    _num("particles.count", "int", 200, "Number of grains to generate.", ge=1),
+    _num("particles.count", "int", 300, "Number of grains to generate (the bed must leave 2 d_max between its floor and top margins for the measurement: with the default sand at porosity 0.40, at least 233 grains; a smaller count is refused before any DEM step with the count needed).", ge=1),
     _num("particles.size_min_m", "float", 0.5e-3, "Smallest grain diameter (m).", gt=0),
     _num("particles.size_max_m", "float", 1.0e-3, "Largest grain diameter (m); must be > size_min_m.", gt=0),
     _num("particles.sieve_sizes_m", "float_list", None, "Optional grading curve: sieve openings (m), increasing, each in (size_min_m, size_max_m]. Class k holds the grains between the previous opening (size_min_m for k = 0) and sieve_sizes_m[k].", gt=0),
@@ -213,11 +213,10 @@ _FIELDS = [
     _num("particles.radius_m", "float", None, "Sphere radius (m) for single-sphere scenes (sphere_array, settling_sphere).", gt=0),
     _num("particles.solid_fraction", "float", None, "Solid fraction φ of the simple cubic sphere array (π/6 = touching).", gt=0, le=0.5236, interval=True),
     # [flow]
-    _enum("flow.driver", ("pressure", "body_force", "velocity"), "How the flow is driven: pressure inlet/outlet, body force on a periodic sample, or velocity inlet."),
+    _enum("flow.driver", ("auto", "pressure", "body_force"), "How the flow is driven: \"pressure\" (inlet/outlet head difference; permeability, fluidization) or \"body_force\" (a body force equal to the gradient on a periodic sample; sphere_array, poiseuille). \"auto\" takes the scene kind's driver; a driver the kind does not implement is refused. A settling_sphere has no imposed flow."),
     _num("flow.hydraulic_gradient", "float", 0.1, "Hydraulic gradient i = ΔP/(ρ_f g L) (dimensionless).", gt=0, le=50),
     _num("flow.gradient_steps", "float_list", None, "Fluidization: hydraulic gradients applied one after the other (each run to steady state).", gt=0, le=50),
     _enum("flow.direction", ("forward", "backward"), "Flow towards +flow_axis (forward) or −flow_axis (backward); with flow_axis = z, forward is upward."),
-    _num("flow.velocity_m_s", "float", None, "Inlet (superficial) velocity (m/s) for driver = \"velocity\".", ge=0),
     # [run]
     _num("run.resolutions", "int_list", None, "Resolution ladder of `lbmdem run` (permeability of frozen grains, sphere_array): cells per diameter of each level, run coarse to fine on the same packing (each level starts from the coarser level's steady field); results.json then reports every level's k, the observed order, the Richardson-extrapolated k and the Grid Convergence Index of the finest level. Without it (or with --single, or from Python's Simulation) one level runs at domain.cells_per_diameter.", ge=4, le=64),
     _num("run.max_steps", "int", 20000, "Maximum fluid steps (per gradient step in fluidization).", ge=1),
@@ -353,7 +352,6 @@ class FlowParams:
     hydraulic_gradient: float
     gradient_steps: tuple[float, ...] | None
     direction: str
-    velocity_m_s: float | None
 
     @property
     def sign(self) -> int:
@@ -539,6 +537,11 @@ def _flatten_overrides(overrides) -> dict[str, Any]:
 
 
 def _unknown_key_message(key: str) -> str:
+    if key in REMOVED_KEYS:
+        return f"key '{key}' is no longer accepted: {REMOVED_KEYS[key]}"
+    if key in SECTIONS:
+        example = next(iter(SECTIONS[key]), "")
+        return f"'{key}' is a section, not a key: give a key inside it, e.g. '{key}.{example}'"
     section = key.split(".", 1)[0]
     if "." not in key or section not in SECTIONS:
         close = difflib.get_close_matches(key, list(SECTIONS) + list(SCHEMA), n=1)
@@ -623,6 +626,17 @@ def _validate_value(f: Field, value):
     return value
 
 
+# the drivers each scene kind implements (the first is what flow.driver = "auto" resolves to)
+KIND_DRIVERS = {"permeability": ("pressure",), "fluidization": ("pressure",), "sphere_array": ("body_force",),
+                "poiseuille": ("body_force",), "settling_sphere": (), "packing": ()}
+
+# keys an earlier version had, with what replaces them (an unknown-key message says so)
+REMOVED_KEYS = {
+    "flow.velocity_m_s": "a velocity inlet is not implemented: the flow is driven by flow.hydraulic_gradient "
+                         "(flow.driver = 'pressure' or 'body_force')",
+}
+
+
 def _cross_check(v: dict[str, Any], base_dir: Path | None) -> None:
     """Rules that involve more than one key."""
     kind = v["scene.kind"]
@@ -685,8 +699,13 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None) -> None:
                              f"needs scene.kind 'permeability' or 'fluidization' with particles.frozen = true, or "
                              f"'sphere_array'; got scene.kind = '{kind}', particles.frozen = {v['particles.frozen']}")
 
-    if v["flow.driver"] == "velocity" and v["flow.velocity_m_s"] is None:
-        raise SceneError('flow.velocity_m_s is required when flow.driver = "velocity"')
+    drivers = KIND_DRIVERS[kind]
+    if v["flow.driver"] == "auto":
+        v["flow.driver"] = drivers[0] if drivers else "auto"
+    elif v["flow.driver"] not in drivers:
+        what = (f"the drivers it implements: {', '.join(repr(d) for d in drivers)} (or 'auto')" if drivers
+                else "it has no imposed flow: leave flow.driver unset ('auto')")
+        raise SceneError(f"flow.driver = {v['flow.driver']!r} is not implemented for scene.kind = '{kind}': use {what}")
 
     def need(key, why):
         if v[key] is None:
@@ -861,7 +880,7 @@ def scene_reference_markdown() -> str:
         "",
         "Cross-field rules: `particles.size_min_m < particles.size_max_m`; the sieve lists come together, "
         "have the same length, increase, lie in (size_min_m, size_max_m] and the fractions sum to 1; "
-        '`particles.source = "file"` needs `particles.file`; `flow.driver = "velocity"` needs `flow.velocity_m_s`; '
+        '`particles.source = "file"` needs `particles.file`; `flow.driver` must be one the scene kind implements (permeability and fluidization: `"pressure"`; sphere_array and poiseuille: `"body_force"`; `"auto"` picks it); '
         "`run.min_steps ≤ run.max_steps`; `sphere_array` needs `particles.solid_fraction`, `particles.radius_m` and "
         "periodic lateral boundaries; `settling_sphere` needs `particles.radius_m` and `domain.size_m`; `poiseuille` "
         "needs `domain.size_m`; `fluidization` needs `domain.flow_axis = \"z\"` and `flow.direction = \"forward\"` (upward).",
