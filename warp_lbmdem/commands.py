@@ -50,6 +50,11 @@ def _cmd_run(args):
             from .ladder import single_level_line
 
             print(single_level_line(results))
+    elif results.kind == "settling_sphere":
+        ex = results.extra
+        print(f"terminal velocity = {ex.get('terminal_velocity_m_s', float('nan')):.4g} m/s   reference = "
+              f"{ex.get('reference_velocity_m_s', float('nan')):.4g} m/s   Re = {results.reynolds:.3g}"
+              f"   ({results.wall_time_s:.1f} s on {results.device})")
     else:
         print(f"porosity = {results.porosity:.4f} ± {results.porosity_uncertainty:.4f}"
               f"   ({results.wall_time_s:.1f} s on {results.device})")

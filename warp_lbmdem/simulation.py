@@ -287,8 +287,10 @@ class Simulation:
         z_a = max(z_a, buf + 1)
         z_b = min(z_b, nz - buf - 2)
         if z_b - z_a < 2:
-            raise SceneError(f"the packed bed is too short for a permeability measurement at "
-                             f"{sc.domain.cells_per_diameter} cells per diameter (measured region {z_b - z_a} cells)")
+            raise SceneError(f"the packed bed is too short for a permeability measurement at domain.cells_per_diameter "
+                             f"= {sc.domain.cells_per_diameter}: its central region spans {max(z_b - z_a, 0)} cells "
+                             f"between the planes, at least 2 are needed; raise particles.count (a deeper bed) or "
+                             f"domain.cells_per_diameter")
         self.planes = (z_a, z_b)
         self.porosity = float(pk.porosity)
         self.porosity_uncertainty = float(pk.porosity_uncertainty)

@@ -1,0 +1,61 @@
+"""Issue 41, minor items: what the command line prints when a run stops or is of a kind without k."""
+
+from pathlib import Path
+
+import pytest
+
+from warp_lbmdem import run as run_mod
+from warp_lbmdem.cli import main
+from warp_lbmdem.errors import StabilityError
+from warp_lbmdem.simulation import Results
+
+
+def _fake_run(results=None, exc=None):
+    def fake(scene, out, **kw):
+        if exc is not None:
+            raise exc
+        return results, Path(out)
+
+    return fake
+
+
+def test_settling_sphere_prints_its_terminal_velocity_not_a_porosity(tmp_path, capsys, monkeypatch):
+    r = Results(scene="settling_sphere", kind="settling_sphere", device="cpu", reynolds=0.5,
+                extra={"terminal_velocity_m_s": 0.0123, "reference_velocity_m_s": 0.0131})
+    monkeypatch.setattr(run_mod, "run_scene", _fake_run(r))
+    assert main(["run", "settling_sphere", "--out", str(tmp_path / "r"), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "terminal velocity = 0.0123 m/s" in out and "reference = 0.0131 m/s" in out
+    assert "nan" not in out
+
+
+@pytest.mark.parametrize("error, keys", [
+    (StabilityError("fluid blew up at step 40: non-finite", step=40, cell=(1, 2, 3)),
+     ("flow.hydraulic_gradient", "fluid.tau", "domain.cells_per_diameter")),
+    (StabilityError("grain 3 has a non-finite position or velocity at fluid step 5", step=5, particle=3),
+     ("particles.stiffness_scale", "run.dem_substeps")),
+    (StabilityError("the DEM needs 20000 sub-steps per fluid step"), ("run.dem_substeps_max",)),
+])
+def test_instability_names_the_keys_to_change(tmp_path, capsys, monkeypatch, error, keys):
+    monkeypatch.setattr(run_mod, "run_scene", _fake_run(exc=error))
+    assert main(["run", "poiseuille", "--out", str(tmp_path / "r"), "--quiet"]) == 3
+    err = capsys.readouterr().err
+    assert "to make it stable" in err
+    for k in keys:
+        assert k in err, err
+
+
+def test_interrupt_says_how_to_continue_on_its_own_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(run_mod, "run_scene", _fake_run(exc=KeyboardInterrupt()))
+    assert main(["run", "poiseuille", "--out", str(tmp_path / "r"), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("\nlbmdem: interrupted") and "--resume" in err
+
+
+def test_an_unexpected_error_is_one_line_without_a_traceback(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(run_mod, "run_scene", _fake_run(exc=ZeroDivisionError("float division by zero")))
+    assert main(["run", "poiseuille", "--out", str(tmp_path / "r"), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "internal error: ZeroDivisionError" in err and "--debug" in err and "Traceback" not in err
+    with pytest.raises(ZeroDivisionError):
+        main(["--debug", "run", "poiseuille", "--out", str(tmp_path / "r2"), "--quiet"])
