@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from warp_lbmdem import output
-from warp_lbmdem.errors import LbmDemError
+from warp_lbmdem.errors import LbmDemError, SceneError
 from warp_lbmdem.output import (
     INCOMPLETE_MARKER,
     RunFolder,
@@ -106,7 +106,7 @@ def test_run_folder_marker_and_finish(tmp_path):
     run.finish()
     assert not RunFolder.is_incomplete(run.path)
     assert only(run.path) == ["results.json"]
-    with pytest.raises(FileExistsError):
+    with pytest.raises(SceneError, match="already holds a run: pick another folder, or --resume"):
         RunFolder(tmp_path / "run1")
     RunFolder(tmp_path / "run1", overwrite=True).finish()
 
@@ -209,6 +209,31 @@ def test_usd_stage(tmp_path, suffix):
     counts = list(curves.GetCurveVertexCountsAttr().Get())
     assert set(counts) == {2} and len(curves.GetPointsAttr().Get(0)) == 2 * len(counts)
     assert UsdGeom.BasisCurves(st.GetPrimAtPath("/World/Domain"))
+
+
+@pytest.mark.parametrize("shape", [(32, 1), (1, 40), (64, 2)])
+def test_usd_slice_one_cell_thin(tmp_path, shape):
+    """A slice one or two cells thin (poiseuille at ≥ 32 cells/d: the flow axis is one cell) gets its
+    arrows too (issue 41 item 12: a zero-size reduction had ended such a run)."""
+    from pxr import Usd, UsdGeom
+
+    w = UsdSceneWriter(tmp_path / "s.usda", meters_per_unit=1.0, up_axis="Z", time_codes_per_second=1)
+    vel = np.ones(shape + (3,)) * 1e-3
+    w.add_velocity_slice("slice_y", 0, (0, 0, 0), (1, 0, 0), (0, 0, 1), vel, 1e-4, arrows_per_side=16)
+    w.save()
+    st = Usd.Stage.Open(str(tmp_path / "s.usda"))
+    curves = UsdGeom.BasisCurves(st.GetPrimAtPath("/World/Fluid/slice_y_arrows"))
+    assert len(curves.GetCurveVertexCountsAttr().Get()) >= 1
+
+
+def test_poiseuille_usd_at_32_cells_per_diameter(tmp_path):
+    from warp_lbmdem.run import run_scene
+    from warp_lbmdem.scene import load_scene
+
+    sc = load_scene("poiseuille", overrides=["domain.cells_per_diameter=32", "run.max_steps=100",
+                                             "run.min_steps=100", "run.check_interval=50", "run.output_frames=2"])
+    res, folder = run_scene(sc, tmp_path / "run", progress=False)
+    assert (folder / "scene.usda").exists() and (folder / "results.json").exists()
 
 
 def test_usd_save_failure_keeps_old_file(tmp_path, monkeypatch):

@@ -29,7 +29,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .errors import LbmDemError
+from .errors import LbmDemError, SceneError
 
 __all__ = [
     "atomic_write_bytes",
@@ -47,6 +47,8 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "latest_checkpoint",
+    "checkpoints_newest_first",
+    "load_latest_intact_checkpoint",
     "INCOMPLETE_MARKER",
 ]
 
@@ -231,17 +233,31 @@ class RunFolder:
         self._created = not self.path.exists()
         if not self._created:
             if not self.path.is_dir():
-                raise FileExistsError(f"run folder '{self.path}' exists and is not a folder")
-            others = [p for p in self.path.iterdir() if p.name != INCOMPLETE_MARKER]
+                raise SceneError(f"--out '{self.path}' exists and is not a folder: give a folder path (a new one, "
+                                 f"or an earlier run folder with --resume / --overwrite)")
+            try:
+                others = [p for p in self.path.iterdir() if p.name != INCOMPLETE_MARKER]
+            except OSError as e:
+                raise SceneError(f"--out '{self.path}': cannot list the folder ({e.strerror or e})") from e
             if others and not (resume or overwrite):
-                raise FileExistsError(
-                    f"run folder '{self.path}' already holds a run; pick another folder, or resume / overwrite it"
-                )
-            self._remove_stale_temps()
-            if overwrite and not resume and (others or self.marker.exists()):
-                self._remove_previous_run()
-        self.path.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(self.marker, "run in progress\n")
+                what = "a run" if any((self.path / n).exists() for n in ("scene.toml", "results.json",
+                                                                           INCOMPLETE_MARKER)) else "other files"
+                raise SceneError(f"--out '{self.path}' already holds {what}: pick another folder, or --resume to "
+                                 f"continue an interrupted run there, or --overwrite to replace it")
+        elif resume:
+            raise SceneError(f"--resume: run folder '{self.path}' does not exist (nothing to resume); "
+                             f"drop --resume to start a new run there")
+        try:
+            if not self._created:
+                self._remove_stale_temps()
+                if overwrite and not resume and (others or self.marker.exists()):
+                    self._remove_previous_run()
+            self.path.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(self.marker, "run in progress\n")
+        except OSError as e:
+            where = e.filename or self.path
+            raise SceneError(f"--out '{self.path}': cannot write the run folder ('{where}': {e.strerror or e}); "
+                             f"give a folder you can write to") from e
         self.finished = False
 
     def _remove_stale_temps(self) -> None:
@@ -285,6 +301,13 @@ class RunFolder:
 
     def latest_checkpoint(self) -> Path | None:
         return latest_checkpoint(self.checkpoint_dir)
+
+    def checkpoints_newest_first(self) -> list[Path]:
+        return checkpoints_newest_first(self.checkpoint_dir)
+
+    def load_latest_intact_checkpoint(self):
+        """:func:`load_latest_intact_checkpoint` of this folder's checkpoints."""
+        return load_latest_intact_checkpoint(self.checkpoint_dir)
 
     # -- writers (atomic)
     def write_json(self, name: str, obj, **kw) -> Path:
@@ -529,8 +552,9 @@ class UsdSceneWriter:
             self._slices[ident] = info
             if arrows:
                 stride = max(1, math.ceil(max(nu, nv) / max(1, arrows_per_side)))
-                ci = np.arange(stride // 2, nu, stride)
-                cj = np.arange(stride // 2, nv, stride)
+                # an arrow every stride cells, at least one per row (a slice one cell thin: poiseuille)
+                ci = np.arange(min(stride // 2, nu - 1), nu, stride)
+                cj = np.arange(min(stride // 2, nv - 1), nv, stride)
                 curves = UsdGeom.BasisCurves.Define(self.stage, prim_path + "_arrows")
                 curves.CreateTypeAttr(UsdGeom.Tokens.linear)
                 curves.CreateCurveVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(ci) * len(cj), 2, np.int32)))
@@ -866,22 +890,54 @@ def load_checkpoint(path) -> tuple[int, dict[str, np.ndarray], dict[str, Any]]:
         raise
     except FileNotFoundError:
         raise
-    except (OSError, ValueError, json.JSONDecodeError) as e:
-        raise LbmDemError(f"cannot read checkpoint '{path}': {e}") from e
+    except Exception as e:  # noqa: BLE001  (a truncated or corrupt file: zipfile.BadZipFile, EOFError, zlib.error,
+        # a CRC mismatch, OSError, ValueError, JSONDecodeError, ...: numpy and zipfile raise many kinds)
+        raise LbmDemError(f"cannot read checkpoint '{path}' ({type(e).__name__}: {e}): the file is truncated or "
+                          f"corrupt") from e
+    if not isinstance(meta, dict):
+        raise LbmDemError(f"cannot read checkpoint '{path}': its meta record is not a table")
     return step, arrays, meta
 
 
 _CKPT_RE = re.compile(r"step_(\d+)\.npz$")
 
 
-def latest_checkpoint(folder) -> Path | None:
-    """The checkpoint with the largest step in ``folder`` (``step_*.npz``), or None."""
+def checkpoints_newest_first(folder) -> list[Path]:
+    """The checkpoints in ``folder`` (``step_*.npz``), the largest step first ([] without any)."""
     folder = Path(folder)
     if not folder.is_dir():
-        return None
-    best = None
+        return []
+    found = []
     for p in folder.iterdir():
         m = _CKPT_RE.fullmatch(p.name)
-        if m and (best is None or int(m.group(1)) > best[0]):
-            best = (int(m.group(1)), p)
-    return best[1] if best else None
+        if m and p.is_file():
+            found.append((int(m.group(1)), p))
+    return [p for _, p in sorted(found, key=lambda t: t[0], reverse=True)]
+
+
+def latest_checkpoint(folder) -> Path | None:
+    """The checkpoint with the largest step in ``folder`` (``step_*.npz``), or None."""
+    found = checkpoints_newest_first(folder)
+    return found[0] if found else None
+
+
+def load_latest_intact_checkpoint(folder):
+    """The newest checkpoint in ``folder`` that reads back whole (a kill or a full disk can leave the
+    newest one truncated or corrupt: the one before it is then used).
+
+    Returns ``(loaded, bad)``: ``loaded`` is ``(path, step, arrays, meta)`` of the newest readable
+    checkpoint, or None when there is none (no checkpoint, or every one unreadable); ``bad`` lists
+    ``(path, reason)`` of the newer ones that could not be read, newest first.  What to do about them
+    (say so, refuse) is the caller's: :func:`warp_lbmdem.run.run_scene` logs the fallback and
+    refuses a resume whose checkpoints are all unreadable."""
+    bad = []
+    for p in checkpoints_newest_first(folder):
+        try:
+            step, arrays, meta = load_checkpoint(p)
+        except FileNotFoundError:  # removed meanwhile (another process pruning): not corrupt
+            continue
+        except LbmDemError as e:
+            bad.append((p, str(e)))
+            continue
+        return (p, step, arrays, meta), bad
+    return None, bad

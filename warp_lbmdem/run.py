@@ -5,6 +5,7 @@ writing anything leaves no folder behind; ``resume=True`` continues from the las
 checkpoint of an interrupted run.
 """
 
+import hashlib
 import json
 import math
 import time
@@ -15,8 +16,9 @@ import warp as wp
 
 from .dem import ContactState, ParticleState
 from .errors import LbmDemError, SceneError
-from .output import INCOMPLETE_MARKER, RunFolder, UsdSceneWriter, load_checkpoint, plot_convergence, plot_velocity_slice
-from .scene import scene_to_dict, scene_to_toml
+from .kernels.lattice import Q
+from .output import INCOMPLETE_MARKER, RunFolder, UsdSceneWriter, plot_convergence, plot_velocity_slice, to_jsonable
+from .scene import load_scene, scene_to_dict, scene_to_toml
 from .simulation import Simulation
 
 __all__ = ["run_scene"]
@@ -27,6 +29,135 @@ __all__ = ["run_scene"]
 # the last voxelisation (re-voxelised on restore: the same ε field the flags were made with)
 _DEM_ARRAYS = ParticleState.ARRAYS
 _CONTACT_ARRAYS = ContactState.ARRAYS
+
+
+# ----------------------------------------------------------------------------- resume fingerprint
+# Each checkpoint's meta records the resolved scene (scene_to_dict, every key) and a hash of the
+# packing the run used; a resume compares them with the scene and packing it is given and refuses a
+# difference (SceneError: exit 2), which would otherwise continue the old state under the new scene
+# and report a k of neither, or crash on a lattice of another shape.  Every physical and numerical
+# key is compared, except these, which may change on resume without changing what a step computes:
+RESUME_MAY_CHANGE = frozenset({
+    # labels: the run's name and free text
+    "scene.name", "scene.description",
+    # where the run stops, not what its steps do (resuming to run longer, or to a tighter tolerance,
+    # is what --resume is for); a fluidization's are per gradient step: kept for it, below
+    "run.max_steps", "run.min_steps", "run.convergence_tol",
+    # outputs: how often a checkpoint is written, how many USD frames
+    "run.checkpoint_interval", "run.output_frames",
+    # guards that stop a run with an error, never change a step (raised to get past that error)
+    "run.dem_substeps_max", "run.allow_fast_particles",
+    # drivers of run_ladder / run_samples: run_scene runs one level at domain.cells_per_diameter and
+    # one packing of particles.seed, which are compared
+    "run.resolutions", "particles.seeds",
+    # where the populations are stored: the same steps bit for bit (a checkpoint holds every cell)
+    "fluid.storage",
+    # the packing file's path: compared by content instead (the packing hash), so the same file
+    # moved resumes and a different file at the same path is refused
+    "particles.file",
+})
+# a fluidization's finished gradient steps ran under these: changing them would mix two tables
+_FLUIDIZATION_KEEPS = frozenset({"run.max_steps", "run.min_steps", "run.convergence_tol"})
+
+
+def _flat_scene(scene_dict):
+    """{"fluid.tau": 0.8, ...} of a scene_to_dict(-like) nested dict, JSON-normalised (lists, plain
+    numbers), as a checkpoint's meta gives it back."""
+    flat = {f"{sec}.{k}": v for sec, body in scene_dict.items() if isinstance(body, dict) for k, v in body.items()}
+    return json.loads(json.dumps(to_jsonable(flat), allow_nan=False))
+
+
+def _compared_keys(kind):
+    return RESUME_MAY_CHANGE - _FLUIDIZATION_KEEPS if kind == "fluidization" else RESUME_MAY_CHANGE
+
+
+def scene_differences(old_scene_dict, new_scene):
+    """[(key, old, new)] of the keys a resume compares (every key but :data:`RESUME_MAY_CHANGE`) that
+    differ between a recorded scene (scene_to_dict form) and ``new_scene``.  A key only one side
+    knows (another version's schema) is not compared."""
+    old, new = _flat_scene(old_scene_dict), _flat_scene(scene_to_dict(new_scene))
+    skip = _compared_keys(new_scene.kind)
+    return [(k, old[k], new[k]) for k in new if k in old and k not in skip and old[k] != new[k]]
+
+
+def packing_fingerprint(packing):
+    """sha256 (hex) of a packing's grains and box: positions, radii (float64), box_lo, box_hi and the
+    periodic flags; None without a packing."""
+    if packing is None:
+        return None
+    h = hashlib.sha256()
+    for name in ("positions", "radii", "box_lo", "box_hi"):
+        a = np.ascontiguousarray(np.asarray(getattr(packing, name), dtype=np.float64))
+        h.update(name.encode() + str(a.shape).encode() + a.tobytes())
+    h.update(b"periodic" + np.asarray(packing.periodic, dtype=bool).tobytes())
+    return h.hexdigest()
+
+
+def _fmt_value(v):
+    return repr(v) if isinstance(v, str) else json.dumps(v)
+
+
+def _mismatch_error(out_path, against, lines):
+    body = "\n".join(f"  {line}" for line in lines)
+    return SceneError(
+        f"cannot resume run folder '{out_path}': the scene and packing given do not match {against} (old → new):\n"
+        f"{body}\ncontinuing the old state under another scene would report a result of neither; resume with "
+        f"the original scene and packing (the folder's scene.toml and packing.npz), or use --overwrite to start "
+        f"this scene again")
+
+
+def _reference(folder, ck, log):
+    """What a resume is checked against: (recorded scene dict or None, packing hash or None, what it
+    is).  A checkpoint of this version records both; an older one's scene is read from the folder's
+    scene.toml (written by the segment that wrote the checkpoint) and its packing from packing.npz."""
+    fp = ck[3].get("fingerprint") if ck is not None else None
+    if isinstance(fp, dict) and isinstance(fp.get("scene"), dict):
+        return fp["scene"], fp.get("packing_sha256"), f"the run that wrote {ck[0].parent.name}/{ck[0].name}"
+    if ck is not None:
+        log(f"warning: checkpoint {ck[0].name} records no scene fingerprint (written by an older version): the "
+            f"scene is checked against the run folder's scene.toml only")
+    pk_hash = None
+    pk_file = folder.path / "packing.npz"
+    if pk_file.exists():
+        from .packing import Packing
+
+        pk_hash = packing_fingerprint(Packing.load(pk_file))
+    toml = folder.path / "scene.toml"
+    if not toml.exists():
+        return None, pk_hash, "the run folder's packing.npz"
+    try:
+        recorded = scene_to_dict(load_scene(toml))
+    except SceneError as e:
+        log(f"warning: the run folder's scene.toml cannot be read back ({e}): the scene is not checked")
+        recorded = None
+    return recorded, pk_hash, "the run recorded in the run folder's scene.toml (and packing.npz)"
+
+
+def _check_packing(ref_hash, packing, what, against, out_path, scene):
+    """Refuse ``packing`` (the one this resume would use, from ``what``) unless its hash is the
+    recorded one."""
+    if ref_hash is None or packing is None:
+        return
+    new = packing_fingerprint(packing)
+    if new != ref_hash:
+        line = f"the packing ({what}): sha256 {ref_hash[:12]}… → {new[:12]}… (other grains or box)"
+        if what.startswith("particles.file"):
+            line = f"particles.file {_fmt_value(scene.particles.file)} holds another packing than the run's: " \
+                   f"sha256 {ref_hash[:12]}… → {new[:12]}…"
+        raise _mismatch_error(out_path, against, [line])
+
+
+def _checkpoint_to_resume(folder, log):
+    """The newest intact checkpoint (path, step, arrays, meta) or None; a corrupt newer one is named
+    and skipped, and a folder whose checkpoints are all unreadable is refused (SceneError)."""
+    loaded, bad = folder.load_latest_intact_checkpoint()
+    if bad and loaded is None:
+        names = "\n".join(f"  {why}" for _, why in bad)
+        raise SceneError(f"cannot resume run folder '{folder.path}': no checkpoint can be read:\n{names}\n"
+                         f"use --overwrite to start the run again")
+    for p, why in bad:
+        log(f"warning: {why}; resuming from the previous checkpoint, {loaded[0].name}")
+    return loaded, bad
 
 
 def _checkpoint_arrays(sim):
@@ -63,6 +194,11 @@ def _put(obj, name, values):
 
 def _restore(sim, step, arrays):
     f = arrays["f"]
+    m = sim.fluid_model
+    if np.asarray(f).size != Q * m.cell_count:  # (a scene check missed: a checkpoint without fingerprint)
+        raise SceneError(f"the checkpoint holds {np.asarray(f).size // Q} lattice cells, this scene's lattice "
+                         f"{tuple(m.shape)} has {m.cell_count}: it was written for another scene or resolution; "
+                         f"use --overwrite to start this scene again")
     saved_scale = float(arrays["f_storage_scale"]) if "f_storage_scale" in arrays else 1.0
     if saved_scale != sim.fluid_model.storage_scale:
         f = f.astype(np.float64) * (sim.fluid_model.storage_scale / saved_scale)
@@ -156,6 +292,16 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
         stepped further: the flow fields of that check (saved in such a checkpoint with the
         populations) are restored and the results measured from them, which reproduces the
         finished run's result exactly (a checkpoint of an older version without them is refused).
+      * The scene and packing must be the run's: the checkpoint records the resolved scene and a
+        hash of the packing (a checkpoint of an older version: the folder's scene.toml and
+        packing.npz stand in, with a warning logged); a key that differs (all but
+        :data:`RESUME_MAY_CHANGE`), another packing passed, or a packing file that holds other
+        grains is refused with a SceneError naming each difference, old → new, before anything
+        is built or written.
+      * A checkpoint that cannot be read back (truncated, corrupt) is skipped for the previous
+        one, which is logged, and set aside as ``<name>.corrupt`` once the run has resumed; when
+        none can be read the resume is refused (SceneError naming the files; ``--overwrite``
+        starts again).
     overwrite : the earlier run's checkpoints, result, packing and sub-runs are removed first
         (:data:`~warp_lbmdem.output.OVERWRITE_REMOVES`).
 
@@ -177,22 +323,46 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
     with folder:
         t0 = time.perf_counter()
         packing_file = folder.file("packing.npz")
-        if packing is None and resume and packing_file.exists():
+        loaded, bad, ref_hash, against = None, [], None, None
+        if resume:
+            # before anything is built or written: the checkpoint to continue (the newest that reads
+            # back) and the scene / packing that wrote it, which this scene and packing must match
+            loaded, bad = _checkpoint_to_resume(folder, log)
+            recorded, ref_hash, against = _reference(folder, loaded, log)
+            if recorded is not None:
+                diff = scene_differences(recorded, scene)
+                if diff:
+                    raise _mismatch_error(out_path, against,
+                                          [f"{k}: {_fmt_value(a)} → {_fmt_value(b)}" for k, a, b in diff])
             from .packing import Packing
 
-            packing = Packing.load(packing_file)
+            if packing is not None:
+                _check_packing(ref_hash, packing, "the packing passed to run_scene", against, out_path, scene)
+            elif packing_file.exists():
+                packing = Packing.load(packing_file)
+                _check_packing(ref_hash, packing, "the run folder's packing.npz", against, out_path, scene)
+                if scene.particles.source == "file":  # results.json names the file: it must hold this packing
+                    _check_packing(ref_hash, Packing.load(scene.particles.file), "particles.file", against,
+                                   out_path, scene)
         sim = Simulation(scene, device=device, packing=packing, log=log, initial_fields=initial_fields)
+        pk_hash = packing_fingerprint(sim.packing)
+        if resume and ref_hash is not None and pk_hash is not None and pk_hash != ref_hash:  # (a packing made anew)
+            _check_packing(ref_hash, sim.packing, "the scene's packing, made anew", against, out_path, scene)
         if sim.packing is not None and not packing_file.exists():
             sim.packing.save(packing_file)
         folder.write_text("scene.toml", scene_to_toml(scene))
+        # recorded in every checkpoint (see RESUME_MAY_CHANGE): the whole resolved scene and the packing's hash
+        fingerprint = {"scene": scene_to_dict(scene), "packing_sha256": pk_hash}
         start_step = 0
         nothing_left = None  # (converged, change) when the checkpoint resumed from is the run's end
         prior_wall = 0.0  # wall time of the earlier segments up to the checkpoint resumed from
         if resume and sim.fluid_model is not None:
-            ck = folder.latest_checkpoint()
-            if ck is not None:
-                step, arrays, meta = load_checkpoint(ck)
+            if loaded is not None:
+                ck, step, arrays, meta = loaded
                 _restore(sim, step, arrays)
+                for p, _why in bad:  # the steps they held are run again: set aside, kept for inspection
+                    p.replace(p.with_name(p.name + ".corrupt"))
+                    log(f"{p.name} set aside as {p.name}.corrupt")
                 start_step = step
                 prior_wall = float(meta.get("wall_time_s", 0.0))
                 log(f"resumed from {ck.name} (step {step})")
@@ -246,7 +416,8 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
                     arrays["macro_rho"] = s.fluid_state.rho.numpy()
                     arrays["macro_u"] = s.fluid_state.u.numpy()
                 folder.save_checkpoint(s.step_count, arrays,
-                                       {"scene": scene.name, "wall_time_s": prior_wall + time.perf_counter() - t0})
+                                       {"scene": scene.name, "wall_time_s": prior_wall + time.perf_counter() - t0,
+                                        "fingerprint": fingerprint})
 
         if nothing_left is not None:
             results = sim._results(0.0, converged=nothing_left[0], change=nothing_left[1])
