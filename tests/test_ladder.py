@@ -78,6 +78,14 @@ def test_ladder_resume_keeps_finished_levels(sphere_ladder, tmp_path):
     assert res2.k_m_s == pytest.approx(res.k_m_s, rel=1e-12)
     first = json.loads((sphere_ladder / "results.json").read_text())
     assert res.extra["ladder"]["k_finest_m_s"] == pytest.approx(first["extra"]["k_finest_m_s"], rel=1e-3)
+    # a changed scene does not get the finished levels' k: refused, naming the key
+    from warp_lbmdem.errors import SceneError
+
+    (part / "results.json").unlink()
+    (part / ".incomplete").write_text("")
+    with pytest.raises(SceneError, match=r"cpd_08.*\n.*fluid.tau: 1.0 → 0.9"):
+        run_ladder(load_scene("sphere_array_sc", overrides=SA + ["run.resolutions=[8,10,12]", "fluid.tau=0.9"]),
+                   part, resume=True, progress=False)
 
 
 def test_prolonged_start_is_near_the_steady_flow():

@@ -60,7 +60,7 @@ def run_ladder(scene, out_dir, device=None, resume=False, overwrite=False, progr
     """Run ``scene`` at each of ``scene.run.resolutions``; returns (Results of the finest level with
     the ladder in ``extra``, the run folder)."""
     from .packing import Packing
-    from .run import run_scene
+    from .run import check_finished_run, run_scene
     from .simulation import scene_packing
 
     log = log or (lambda msg: None)
@@ -85,6 +85,7 @@ def run_ladder(scene, out_dir, device=None, resume=False, overwrite=False, progr
             done = sub / "results.json"
             if resume and done.exists() and not RunFolder.is_incomplete(sub):
                 res = json.loads(done.read_text())
+                check_finished_run(sub, level_scene, res.get("scene_resolved"))
                 rows.append(_row(n, res, reused=True))
                 log(f"level {i + 1}/{len(levels)} ({n} cells/d): kept from the earlier run, k = {res['k_m_s']:.4g} m/s")
                 fields = None  # the next level resumes or starts from rest
@@ -290,7 +291,7 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
     """``particles.seeds``: one packing per seed, each run (a ladder with run.resolutions) into
     ``samples/seed_S/``; the run folder's results.json reports the mean k over the samples, their
     scatter and the discretisation band.  Returns (Results, folder) as run_scene does."""
-    from .run import run_scene
+    from .run import check_finished_run, run_scene
     from .scene import scene_to_dict, scene_to_toml
 
     log = log or (lambda msg: None)
@@ -307,6 +308,7 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
             log(f"sample {i + 1}/{len(seeds)}: particles.seed = {seed}")
             if resume and (sub / "results.json").exists() and not RunFolder.is_incomplete(sub):
                 d = json.loads((sub / "results.json").read_text())
+                check_finished_run(sub, sc, d.get("scene_resolved"))
                 per.append({"seed": int(seed), "k_m_s": float(d["k_m_s"]), "porosity": float(d["porosity"]),
                             "k_band_m_s": d.get("k_band_m_s"), "kept_from_earlier_run": True})
                 continue

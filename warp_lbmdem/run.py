@@ -147,6 +147,17 @@ def _check_packing(ref_hash, packing, what, against, out_path, scene):
         raise _mismatch_error(out_path, against, [line])
 
 
+def check_finished_run(sub, scene, recorded_dict):
+    """A resumed ladder or sample set keeps a finished level's result: refuse it (SceneError, the keys
+    named) when the scene that level ran (its results.json ``scene_resolved``) is not ``scene``."""
+    if not isinstance(recorded_dict, dict):
+        return
+    diff = scene_differences(recorded_dict, scene)
+    if diff:
+        raise _mismatch_error(sub, f"the finished run in '{sub}' (its results.json)",
+                              [f"{k}: {_fmt_value(a)} → {_fmt_value(b)}" for k, a, b in diff])
+
+
 def _checkpoint_to_resume(folder, log):
     """The newest intact checkpoint (path, step, arrays, meta) or None; a corrupt newer one is named
     and skipped, and a folder whose checkpoints are all unreadable is refused (SceneError)."""
