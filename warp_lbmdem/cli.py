@@ -151,7 +151,7 @@ def main(argv=None):
     except StabilityError as e:
         if args.debug:
             raise
-        print(f"lbmdem: numerical instability: {e}", file=sys.stderr)
+        print(f"lbmdem: numerical instability: {e}\nlbmdem: to make it stable: {e.remedy()}", file=sys.stderr)
         return EXIT_UNSTABLE
     except LbmDemError as e:
         if args.debug:
