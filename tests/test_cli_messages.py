@@ -59,3 +59,22 @@ def test_an_unexpected_error_is_one_line_without_a_traceback(tmp_path, capsys, m
     assert "internal error: ZeroDivisionError" in err and "--debug" in err and "Traceback" not in err
     with pytest.raises(ZeroDivisionError):
         main(["--debug", "run", "poiseuille", "--out", str(tmp_path / "r2"), "--quiet"])
+
+
+def test_unavailable_device_is_exit_2_listing_the_devices(tmp_path, capsys):
+    assert main(["run", "poiseuille", "--device", "tpu:7", "--out", str(tmp_path / "r"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "--device 'tpu:7' is not available here" in err and "devices: cpu" in err
+    assert not (tmp_path / "r").exists()
+
+
+def test_no_cuda_driver_warning_on_a_cpu_run():
+    """Warp's native start-up warning about a missing CUDA driver is dropped unless a CUDA device was
+    asked for (a fresh process: Warp prints it once, at initialisation)."""
+    import subprocess
+    import sys
+
+    code = "import sys; from warp_lbmdem.cli import main; sys.exit(main(['info']))"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "CUDA driver" not in r.stderr and "device cpu" in r.stdout

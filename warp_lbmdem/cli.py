@@ -89,6 +89,55 @@ def _cmd_bench(args):
     return EXIT_OK
 
 
+# what Warp's native start-up prints on a machine without the NVIDIA driver (a CPU-only laptop or CI)
+_NO_DRIVER = ("Could not find or load the NVIDIA CUDA driver", "Unable to determine CUDA driver version")
+
+
+def init_warp(device=None):
+    """wp.init(), with the native "no CUDA driver" warnings dropped unless a CUDA device was asked for
+    (``device`` starting with "cuda"); anything else Warp prints at start-up is passed on."""
+    import os
+    import tempfile
+
+    import warp as wp
+
+    want_cuda = str(device or "").startswith("cuda")
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):  # stderr is not a file (captured): nothing to filter
+        fd = None
+    if fd is None or want_cuda:
+        wp.init()
+        return
+    sys.stderr.flush()
+    saved = os.dup(fd)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), fd)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, fd)
+            os.close(saved)
+            tmp.seek(0)
+            text = tmp.read().decode(errors="replace")
+    for line in text.splitlines():
+        if not any(m in line for m in _NO_DRIVER):
+            print(line, file=sys.stderr)
+
+
+def _check_device(device):
+    """--device names a device this machine has, else a SceneError (exit 2) listing those it has."""
+    if device is None:
+        return
+    import warp as wp
+
+    try:
+        wp.get_device(device)
+    except (ValueError, RuntimeError, TypeError) as e:
+        have = ", ".join(d.alias for d in wp.get_devices())
+        raise SceneError(f"--device {device!r} is not available here ({e}); devices: {have}") from e
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="lbmdem", description="LBM-DEM permeability of granular soils (NVIDIA Warp)")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -141,7 +190,9 @@ def main(argv=None):
     wp.config.log_level = logging.WARNING
     parser = build_parser()
     args = parser.parse_args(argv)
+    init_warp(getattr(args, "device", None))
     try:
+        _check_device(getattr(args, "device", None))
         return args.func(args)
     except SceneError as e:
         if args.debug:
