@@ -1,9 +1,13 @@
 #!/usr/bin/env bash
 # Resolution studies and the frozen-bed bench of the interpolated boundary on a GPU (docs/accuracy.md,
-# docs/performance.md), after the warp wheel is installed in ~/site (scripts/gpu_session.sh's set-up).
-# usage: bash scripts/gpu_converge.sh default|table3   (gpu_inputs/default_packing.npz carried for "default")
-export PYTHONPATH=~/site:$PWD:$PYTHONPATH PYTHONUNBUFFERED=1
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+# docs/performance.md), run from the repository root with warp-lang installed (pip); results go to $OUT.
+# usage: bash scripts/gpu_converge.sh default|table3
+# "default" reads gpu_inputs/default_packing.npz (python scripts/make_packing.py default
+# gpu_inputs/default_packing.npz; made on the GPU and saved there when it is missing).
+# PYTHONPATH from the environment is kept (a Warp installed elsewhere can be named there), with the
+# repository prepended.
+export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT" gpu_inputs
 P="python3 scripts/converge_study.py"
 for stage in "$@"; do
   case $stage in

@@ -1,21 +1,28 @@
 #!/usr/bin/env bash
-# GPU session stages, run after the warp wheel is installed in ~/site (docs/performance.md, "GPU session").
+# GPU benchmark and validation stages (docs/performance.md, "Running the GPU benchmarks"), run from the
+# repository root with warp-lang installed (pip); results go to $OUT (default /tmp/out).
 # usage: bash scripts/gpu_session.sh STAGE...
-#   next info lbm graphs dem coupled frozen storage fluidization perf core experiments probe frozen_old frozen_base all
-#   validate quick table3
-# A packing made on the CPU (gpu_inputs/default_packing.npz, carried) spares the GPU the packing run.
+#   docs: every figure the docs quote (= info all storage validate graphs)
+#   info lbm graphs dem coupled frozen storage fluidization perf core experiments probe all validate quick table3
+#   next frozen_base frozen_old: same-card comparisons with an older tree of the code unpacked under
+#     gpu_inputs/ (`git archive COMMIT warp_lbmdem kernels scenes`)
+# A packing made on the CPU (gpu_inputs/default_packing.npz: python scripts/make_packing.py default
+# gpu_inputs/default_packing.npz) spares the GPU the packing run.
 # Each stage logs under $OUT and has its own timeout, so a slow stage cannot cost the others' results.
-export PYTHONPATH=~/site:$PWD:$PYTHONPATH PYTHONUNBUFFERED=1
+# PYTHONPATH from the environment is kept (a Warp installed elsewhere can be named there), with the
+# repository prepended.
+export CALLER_PYTHONPATH=${CALLER_PYTHONPATH-${PYTHONPATH:-}}
+export PYTHONPATH=$PWD${CALLER_PYTHONPATH:+:$CALLER_PYTHONPATH} PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 L="python3 -m warp_lbmdem.cli"
 PK=""; [ -f gpu_inputs/default_packing.npz ] && PK="--packing gpu_inputs/default_packing.npz"
-# "next" (an older plan, docs/performance.md "Status of the GPU targets" has the current one): fp16/fp32 256³ and
-# the frozen bed, where the frozen step's time goes, and the same figures from the tree before
-# entries 15–17 (gpu_inputs/base, `git archive 81430bf warp_lbmdem kernels scenes`) on the same card
+# "next": fp16/fp32 256³ and the frozen bed, where the frozen step's time goes, and the same figures
+# from an older tree (gpu_inputs/base) on the same card
 args=()
 for stage in "$@"; do
   # (experiments, with EXP_LBM empty: only the frozen bench over the fluid-cell list)
   if [ "$stage" = next ]; then args+=(info core probe experiments frozen_base); export EXP_LBM=${EXP_LBM-}
+  elif [ "$stage" = docs ]; then args+=(info all storage validate graphs)
   else args+=("$stage"); fi
 done
 set -- "${args[@]}"
@@ -67,9 +74,11 @@ PY
           done ;;
     storage) # entry 23: the frozen bed at 36 cells/d with every lattice cell stored and with the
              # fluid cells only (one row each, the same packing and empty box), then both storages'
-             # populations compared bit for bit after the same steps on this device
+             # populations compared bit for bit after the same steps on this device; the boundary of the
+             # docs' figures is psm (STORAGE_BOUNDARY=interpolated, or a comma list, for the others)
              timeout ${STORAGE_S:-200} $L bench coupled --bed frozen --cells-per-diameter ${FROZEN_CPD:-36} \
-               --storage ${STORAGE_LIST:-lattice,fluid} --device cuda:0 --json $PK 2>>"$OUT/storage.err" | tee "$OUT/storage.json"
+               --storage ${STORAGE_LIST:-lattice,fluid} --solid-boundary ${STORAGE_BOUNDARY:-psm} \
+               --device cuda:0 --json $PK 2>>"$OUT/storage.err" | tee "$OUT/storage.json"
              # (STORAGE_LIST=fluid: the fluid row only, with its own empty box, for the shortest call;
              # STORAGE_CHECK=0 skips the bit-for-bit check; an older tree's kernel on the same card: frozen_old)
              [ "${STORAGE_CHECK:-1}" = 1 ] && timeout 120 python3 scripts/gpu_fluid_storage.py cuda:0 12 40 ${STORAGE_PRECISIONS:-fp32,fp16} 2>>"$OUT/storage.err" | tee "$OUT/storage_check.txt" ;;
@@ -79,7 +88,7 @@ PY
     frozen_base) OLD_TREE=base OLD_PRECISIONS="fp16 fp32" bash "$0" frozen_old ;;
     frozen_old) # the frozen bed with the kernel tree in gpu_inputs/pre_fast (an older commit's
                 # warp_lbmdem/ and kernels/), for a same-card comparison
-                ( cd gpu_inputs/${OLD_TREE:-pre_fast} && export PYTHONPATH=~/site:$PWD
+                ( cd gpu_inputs/${OLD_TREE:-pre_fast} && export PYTHONPATH=$PWD${CALLER_PYTHONPATH:+:$CALLER_PYTHONPATH}
                   for p in ${OLD_PRECISIONS:-fp16}; do
                     timeout 60 $L bench lbm --size 256 --steps 40 --precision $p --device cuda:0 --json; done
                   timeout ${FROZEN_S:-120} $L bench coupled --bed frozen --cells-per-diameter 36 --device cuda:0 \
@@ -94,16 +103,17 @@ PY
     validate) for g in ${VALIDATE_GROUPS:-fluid dem coupling}; do
                 timeout ${VALIDATE_S:-200} $L validate $g --device cuda:0 --json "$OUT/validate_$g.json" 2>&1 \
                   | tee -a "$OUT/validate.log"; done ;;
-    table3) # Table 3 of the source study at 16 cells/d50 (T3_CPD=24 for the next call: four runs of up to
-            # 150 s each fit one 600 s call, eight do not), on the CPU-made packings of the
-            # 8 cells/d runs (gpu_inputs/packing_n0XX.npz: scripts/make_packing.py, seed 1); results.json and
+    table3) # Table 3 of the source study at 16 cells/d50 (T3_CPD="24 32" for the finer levels), on the
+            # CPU-made packings of the 8 cells/d runs (gpu_inputs/packing_n0XX.npz: python
+            # scripts/make_packing.py permeability_n039 gpu_inputs/packing_n039.npz, and n046); results.json and
             # the velocity slice of each run under $OUT/table3/; no checkpoints or USD frames;
             # T3_N picks the cases (default "n039 n046"), T3_S the limit per run (32 cells/d: ~100-165 s on an H200)
+            # T3_BOUNDARY=psm: the partially saturated cells of docs/table3.md's 8-32 cells/d table (default: the scene's)
             for c in ${T3_CPD:-16}; do for n in ${T3_N:-n039 n046}; do
               d=/tmp/t3/${n}_$c; o="$OUT/table3/${n}_$c"; mkdir -p "$o"
               timeout ${T3_S:-150} $L run permeability_$n --device cuda:0 --out $d --overwrite --quiet \
                 --set domain.cells_per_diameter=$c --set run.max_steps=${T3_STEPS:-120000} \
-                --set run.checkpoint_interval=0 --set run.output_frames=0 \
+                --set run.checkpoint_interval=0 --set run.output_frames=0 ${T3_BOUNDARY:+--set fluid.solid_boundary=$T3_BOUNDARY} \
                 --set particles.source=file --set particles.file=$PWD/gpu_inputs/packing_$n.npz 2>&1 \
                 | tail -4 | tee -a "$OUT/table3.log"
               cp $d/results.json $d/*.png "$o/" 2>/dev/null; done; done ;;
