@@ -3,7 +3,7 @@ import json, os, sys, time
 import numpy as np
 import warp as wp
 wp.init()
-from warp_lbmdem import flows
+from warp_lbmdem.validation import flows
 from warp_lbmdem.bench import bench_lbm, copy_bandwidth
 
 out = os.environ.get("OUT", ".")

@@ -5,7 +5,7 @@ import math
 import numpy as np
 
 from warp_lbmdem.bench import bench_fluidization, bench_lbm, lattice_bed
-from warp_lbmdem.bench_dem import bench_dem
+from warp_lbmdem.bench.dem import bench_dem
 
 
 def test_lattice_bed_has_no_overlaps_and_the_stated_porosity():

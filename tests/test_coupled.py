@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from warp_lbmdem import SceneError, StabilityError
-from warp_lbmdem.cases_moving import SETTLING_QUICK, SETTLING_TOLERANCE, fluidization_overrides, quick_bed, \
+from warp_lbmdem.validation.cases_moving import SETTLING_QUICK, SETTLING_TOLERANCE, fluidization_overrides, quick_bed, \
     run_settling
 from warp_lbmdem.scene import load_scene
 from warp_lbmdem.simulation import Simulation, settling_reference, terminal_velocity

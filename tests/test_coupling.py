@@ -1,7 +1,7 @@
 """Grain–fluid coupling (partially saturated cells, SPEC §4–§6), checked against references.
 
 Every test compares a measured number with a formula or a published table and states its
-tolerance; the case functions live in :mod:`warp_lbmdem.cases_coupling` (shared with
+tolerance; the case functions live in :mod:`warp_lbmdem.validation.cases_coupling` (shared with
 ``lbmdem validate``).  Default tests run in a few minutes on 2 CPU cores; the ``slow`` ones
 are the tighter/larger versions (``pytest -m slow``).
 """
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warp_lbmdem import cases_coupling as cc
+from warp_lbmdem.validation import cases_coupling as cc
 
 DEVICE = "cpu" if not wp.is_cuda_available() else None
 
@@ -238,7 +238,7 @@ def test_reference_tables_travel_with_the_package():
     from pathlib import Path
 
     import warp_lbmdem
-    from warp_lbmdem.cases_coupling import reference_dir, zick_homsy_table
+    from warp_lbmdem.validation.cases_coupling import reference_dir, zick_homsy_table
 
     d = reference_dir()
     assert Path(warp_lbmdem.__file__).resolve().parent in d.resolve().parents or \
@@ -300,7 +300,7 @@ def test_grain_touching_a_domain_wall_feels_no_force_from_the_wall(kind):
     """A grain at rest against a bounce-back wall of the domain, in fluid at rest: the wall's
     bounce-back is not the grain's, so the force is zero (the bug it guards against charged the
     wall's pressure, ~ρ0/3 a cell face, to the grain: -8 lattice units here)."""
-    from warp_lbmdem.flows import FULLY_COVERED
+    from warp_lbmdem.coupling import FULLY_COVERED
     from warp_lbmdem.lbm import FluidSolver
 
     kw = {"moving_solids": True} if kind == "moving" else {"fixed_grains": True}
@@ -362,7 +362,7 @@ def test_fluid_storage_with_grains_at_rest_matches_the_lattice_storage():
     (the frozen bed: ε per column, gathered from the coupling's per-cell field).  When the coupling
     re-voxelises (grains moved between steps), the solver gathers ε again."""
     from warp_lbmdem.coupling import PsmLattice
-    from warp_lbmdem.flows import FULLY_COVERED
+    from warp_lbmdem.coupling import FULLY_COVERED
     from warp_lbmdem.lbm import FluidModel, FluidSolver
 
     def run(storage, exchange, move=False):
@@ -410,7 +410,7 @@ def test_fluid_cell_list_launch_matches_the_lattice_launch():
     the link mask says solid) gives the fluid cells' populations and the exchange bit for bit as
     the bounce slots (the default), with both launches."""
     from warp_lbmdem.coupling import PsmLattice
-    from warp_lbmdem.flows import FULLY_COVERED
+    from warp_lbmdem.coupling import FULLY_COVERED
     from warp_lbmdem.lbm import FluidModel, FluidSolver
 
     def run(compact, exchange, bounce_slots=True):

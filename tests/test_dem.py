@@ -16,7 +16,7 @@ from warp_lbmdem.dem import (
     rayleigh_time_step,
 )
 from warp_lbmdem.errors import SceneError, StabilityError
-from warp_lbmdem.cases_dem import hertz_theory, hertz_wall_impact, oblique_impact, restitution_wall, run_impact
+from warp_lbmdem.validation.cases_dem import hertz_theory, hertz_wall_impact, oblique_impact, restitution_wall, run_impact
 
 wp.config.quiet = True
 DEVICE = "cpu"

@@ -28,8 +28,8 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warp_lbmdem.cases_coupling import _nt_b, sphere_psm
-from warp_lbmdem.cases_dem import hertz_theory, run_impact
+from warp_lbmdem.validation.cases_coupling import _nt_b, sphere_psm
+from warp_lbmdem.validation.cases_dem import hertz_theory, run_impact
 from warp_lbmdem.dem import DEMSolver, Material, ParticleModel, Wall
 from warp_lbmdem.errors import StabilityError
 from warp_lbmdem.lbm import FluidSolver
@@ -201,7 +201,7 @@ def test_grains_touching_pressure_planes():
 
 @pytest.mark.slow
 def test_grains_touching_pressure_planes_packed_bed():
-    from warp_lbmdem.cases_moving import quick_bed
+    from warp_lbmdem.validation.cases_moving import quick_bed
 
     bed = quick_bed()
     k = [Simulation(load_scene("default", overrides=[f"domain.buffer_cells={b}", "run.output_frames=0"]),

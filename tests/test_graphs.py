@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warp_lbmdem.bench_dem import _bed
+from warp_lbmdem.bench.dem import _bed
 from warp_lbmdem.dem import DEMSolver, Material, ParticleModel
 
 DEVICE = os.environ.get("LBMDEM_TEST_DEVICE", "cpu")  # the GPU session runs these on cuda:0 too
@@ -136,7 +136,7 @@ def _run_sim(name, overrides, graphs, packing=None):
 
 def test_settling_sphere_from_graphs_matches_eager():
     """Moving grain: re-voxelise decision, fluid step, force, DEM sub-steps in one graph."""
-    from warp_lbmdem.cases_moving import SETTLING_QUICK
+    from warp_lbmdem.validation.cases_moving import SETTLING_QUICK
 
     ov = SETTLING_QUICK + ["run.max_steps=150", "run.check_interval=50", "run.min_steps=150"]
     eager, r_e = _run_sim("settling_sphere", ov, graphs=False)

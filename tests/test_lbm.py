@@ -8,7 +8,8 @@ import pytest
 import warp as wp
 
 from warp_lbmdem import StabilityError
-from warp_lbmdem import flows, lbm
+from warp_lbmdem import lbm
+from warp_lbmdem.validation import flows
 from warp_lbmdem.kernels.collide_stream import make_step_kernel
 from warp_lbmdem.lbm import FluidModel, FluidSolver
 from warp_lbmdem.units import LatticeUnits

@@ -1,5 +1,5 @@
 """Model only what a scene requires (issue 7, item 5): the frozen-bed path against the full
-coupled loop on the same bed, equal settings (warp_lbmdem.model_cost.frozen_vs_coupled).
+coupled loop on the same bed, equal settings (warp_lbmdem.studies.model_cost.frozen_vs_coupled).
 
 The bed is the 300-grain deposit of cases_moving.quick_bed() (n = 0.40, periodic sides) with
 gravity on and i = 0.1 upward (≪ i_c ≈ 1), so the grains stay put under their submerged weight.
@@ -12,8 +12,8 @@ import warnings
 
 import pytest
 
-from warp_lbmdem.cases_moving import quick_bed
-from warp_lbmdem.model_cost import format_report, frozen_vs_coupled
+from warp_lbmdem.validation.cases_moving import quick_bed
+from warp_lbmdem.studies.model_cost import format_report, frozen_vs_coupled
 
 
 @pytest.fixture(scope="module")

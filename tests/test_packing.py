@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from warp_lbmdem.cases_dem import packing_to_porosity
+from warp_lbmdem.validation.cases_dem import packing_to_porosity
 from warp_lbmdem.errors import SceneError
 from warp_lbmdem.packing import Packing, SizeDistribution, measure_porosity, pack
 

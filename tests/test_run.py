@@ -153,7 +153,7 @@ def test_python_api_user_kernel_between_steps(default_run):
 def test_resume_moving_grains_same_trajectory(tmp_path):
     """A settling-sphere run stopped at its checkpoint and resumed follows the uninterrupted run:
     the checkpoint holds the grains, their contacts, the cell flags and the last voxelisation."""
-    from warp_lbmdem.cases_moving import SETTLING_QUICK
+    from warp_lbmdem.validation.cases_moving import SETTLING_QUICK
 
     overrides = SETTLING_QUICK + ["run.max_steps=300", "run.check_interval=50", "run.checkpoint_interval=150",
                                   "run.output_frames=0", "run.min_steps=300"]
@@ -177,7 +177,7 @@ def test_fluidization_resume_mid_gradient(tmp_path):
     """A fluidisation run killed in its second gradient step resumes from the checkpoint there: the
     finished step's row is kept, the running one continues from its start, and the table equals
     the uninterrupted run's."""
-    from warp_lbmdem.cases_moving import fluidization_overrides, quick_bed
+    from warp_lbmdem.validation.cases_moving import fluidization_overrides, quick_bed
 
     ov = fluidization_overrides(True) + ["flow.gradient_steps=[0.5,0.8]", "run.max_steps=200", "run.min_steps=200",
                                          "run.check_interval=50", "run.checkpoint_interval=100"]

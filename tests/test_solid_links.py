@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from warp_lbmdem.flows import sc_array_sharp
+from warp_lbmdem.validation.flows import sc_array_sharp
 from warp_lbmdem.kernels.lattice import E, Q
 from warp_lbmdem.lbm import FluidModel, FluidSolver
 from warp_lbmdem.solid_links import SolidLinks, link_tables, sphere_links

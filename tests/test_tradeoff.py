@@ -10,7 +10,7 @@ import pytest
 from warp_lbmdem.cli import main
 from warp_lbmdem.errors import SceneError
 from warp_lbmdem.scene import load_scene
-from warp_lbmdem.tradeoff import (
+from warp_lbmdem.studies.tradeoff import (
     drag_coefficient_from_k,
     duct_mean_velocity_factor,
     parse_sweeps,
@@ -65,8 +65,8 @@ def test_tradeoff_cli_tiny_sweep(tmp_path):
 
 
 def test_sphere_array_K_from_k_matches_flows():
-    """K = g L³ / (6π ν a k) from the scene run agrees with warp_lbmdem.flows.sc_array_psm on the same lattice."""
-    from warp_lbmdem import flows
+    """K = g L³ / (6π ν a k) from the scene run agrees with warp_lbmdem.validation.flows.sc_array_psm on the same lattice."""
+    from warp_lbmdem.validation import flows
     from warp_lbmdem.simulation import Simulation
 
     sc = load_scene("sphere_array_sc", overrides={"domain.cells_per_diameter": 8})
@@ -137,7 +137,7 @@ def test_tradeoff_bed_uses_finest_run(tmp_path):
 # ---------------------------------------------------------------------------- stability
 @pytest.fixture(scope="module")
 def small_map():
-    from warp_lbmdem.stability import stability_map
+    from warp_lbmdem.studies.stability import stability_map
 
     return stability_map(taus=(0.5001, 1.0, 5.0), machs=(0.01, 0.3), collisions=("bgk", "trt"), max_steps=3000,
                          device="cpu")

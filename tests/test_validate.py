@@ -92,7 +92,7 @@ def test_validate_bad_case_name_is_input_error(capsys):
 def test_case_that_raises_is_a_failed_row(monkeypatch):
     @validation.case("_raises_for_test", "test", "raises")
     def _boom(quick, device, precision):
-        from warp_lbmdem.flows import ConvergenceError
+        from warp_lbmdem.validation.flows import ConvergenceError
 
         raise ConvergenceError("no steady state (test)")
 

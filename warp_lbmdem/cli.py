@@ -69,7 +69,7 @@ def _cmd_bench(args):
             rows.append(bench.bench_lbm(size=n["size"], steps=n["steps"], collision=args.collision, precision=p,
                                         device=args.device, threads=args.threads))
     if what in ("dem", "all"):
-        from .bench_dem import bench_dem
+        from .bench.dem import bench_dem
 
         rows.append(bench_dem(n["particles"], device=args.device))
     if what in ("coupled", "all"):

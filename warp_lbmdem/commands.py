@@ -9,6 +9,8 @@ def _cmd_run(args):
     from .scene import load_scene, parse_set
 
     overrides = parse_set(args.set or [])
+    if getattr(args, "memory_limit_gb", None) is not None:
+        overrides["run.memory_limit_gb"] = args.memory_limit_gb
     scene = load_scene(args.scene or "default", overrides=overrides)
     if args.single and scene.run.resolutions is not None:
         scene = scene.with_overrides({"run.resolutions": None})
@@ -16,6 +18,13 @@ def _cmd_run(args):
         from .ladder import default_resolutions
 
         scene = scene.with_overrides({"run.resolutions": default_resolutions(scene)})
+    if getattr(args, "plan", False):  # dry run: the memory plan (warp_lbmdem/memory_plan.py), nothing allocated
+        from .memory_plan import plan_memory
+
+        plan = plan_memory(scene, device=args.device)
+        print(plan.report())
+        plan.check()
+        return 0
     out = Path(args.out) if args.out else Path("runs") / f"{scene.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
     say(f"scene {scene.name} ({scene.kind}) → {out}")
@@ -75,15 +84,21 @@ def add_subcommands(sub):
     s.add_argument("--converge", action="store_true",
                    help="run a resolution ladder (run.resolutions, or a default one) and report the grid-converged k "
                         "with its Grid Convergence Index band")
+    s.add_argument("--plan", action="store_true",
+                   help="dry run: resolve the scene and print its plan (lattice shape, cells, memory by part, steps), "
+                        "allocate nothing; exit 2 if the run would be refused")
+    s.add_argument("--memory-limit-gb", type=float, default=None, metavar="GIB",
+                   help="most memory the run may plan to use (scene key run.memory_limit_gb; default 90 %% of the "
+                        "device's)")
     s.add_argument("--single", action="store_true",
                    help="one level at domain.cells_per_diameter even if the scene names run.resolutions")
     s.set_defaults(func=_cmd_run)
     from .validation import add_parser as _add_validate
 
-    _add_validate(sub)  # lbmdem validate (warp_lbmdem/validation.py)
-    from .stability import add_parser as _add_stability
-    from .tradeoff import add_parser as _add_tradeoff
+    _add_validate(sub)  # lbmdem validate (warp_lbmdem/validation/)
+    from .studies.stability import add_parser as _add_stability
+    from .studies.tradeoff import add_parser as _add_tradeoff
 
-    _add_tradeoff(sub)  # lbmdem tradeoff (warp_lbmdem/tradeoff.py)
-    _add_stability(sub)  # lbmdem stability (warp_lbmdem/stability.py)
+    _add_tradeoff(sub)  # lbmdem tradeoff (warp_lbmdem/studies/tradeoff.py)
+    _add_stability(sub)  # lbmdem stability (warp_lbmdem/studies/stability.py)
     return sub

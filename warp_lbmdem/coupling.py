@@ -17,6 +17,8 @@ from .kernels import voxelize as vk
 from .kernels.collide_stream import PSM_SLOTS
 from .lbm import FluidModel, PsmCoupling
 
+FULLY_COVERED = 1.0 - 1e-6  # ε above which a cell of a fixed grain becomes a bounce-back node
+
 __all__ = ["PsmLattice"]
 
 FORCE_CHUNK = 8  # entries summed per thread before an atomic (vk.hydrodynamic_force)
@@ -107,8 +109,6 @@ class PsmLattice:
                   inputs=[a.particle_pos, self.radius_lu, nx, ny, nz, px, py, pz, self.subsamples, PSM_SLOTS, self.span,
                           a.psm_index, self.entry_fill, a.psm_particle, a.psm_eps, self.overflow], device=d)
         if self.model.moving_solids:
-            from .flows import FULLY_COVERED
-
             wp.launch(vk.update_covered_flags, dim=self.capacity,
                       inputs=[self.n_entries, a.psm_cell, a.psm_index, a.psm_particle, a.psm_eps, float(FULLY_COVERED),
                               nx, ny, nz, px, py, pz], outputs=[self.model.flags], device=d)

@@ -30,9 +30,9 @@ fixed quadrature for spheres cut by lateral planes. The uncertainty is the stand
 over ``n_slabs`` horizontal sub-slabs: std(slab porosities) / sqrt(n_slabs).
 
 Packing files (``Packing.load`` / :func:`load_packing_file`, scene key ``particles.file``) are
-checked, not trusted: shapes, finite values, radii > 0, grains inside the box, no massive
-overlaps; what is missing (box, region) is derived from the grains, and the porosity is measured
-from the grains again, so a stale stored value cannot reach a run's results.
+checked, not trusted: shapes, finite values, radii > 0, lengths within ``LENGTH_RANGE``, grains
+inside the box, no massive overlaps; what is missing (box, region) is derived from the grains, and
+the porosity is measured from the grains again, so a stale stored value cannot reach a run's results.
 """
 
 from __future__ import annotations
@@ -246,6 +246,9 @@ PACKING_FORMAT = ("an .npz archive (np.savez) with 'positions' (n, 3) m and 'rad
 POROSITY_WARN_TOL = 0.005  # stored vs measured porosity: a warning above this
 POROSITY_SAME_TOL = 1e-6  # below this the stored value is the same measurement (float32 rounding): kept
 MAX_OVERLAP_FRACTION = 0.5  # of the smaller radius; DEM packings stay below ~0.5 %
+# lengths a packing file may hold (m): radii in it, |coordinates| below its top; beyond, r³ and squared
+# distances leave float64 (a 1e-290 m grain's volume is 0) and the checks below would misjudge them
+LENGTH_RANGE = (1e-100, 1e100)
 _ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
 _NPY_MAGIC = b"\x93NUMPY"
 
@@ -427,7 +430,8 @@ def load_packing_file(path, log=None) -> Packing:
 
     Format: :data:`PACKING_FORMAT` (what :meth:`Packing.save` writes; ``positions`` and ``radii``
     are enough). Checked: shapes (positions (n, 3), radii (n,), n >= 1), finite values, radii > 0,
-    box_lo < box_hi, every grain centre inside the box, no pair of grains overlapping by more
+    radii in [1e-100, 1e100] m and coordinates within ±1e100 m (:data:`LENGTH_RANGE`), box_lo < box_hi,
+    every grain centre inside the box, no pair of grains overlapping by more
     than half the smaller radius (lateral periodic images included), the region inside the box.
     Derived when absent (a :class:`PackingFileWarning` says what): the box (lateral: the grains'
     bounding box; floor at min(z - r); top at max(z + r)), ``periodic`` (none: the porosity is
@@ -474,6 +478,17 @@ def load_packing_file(path, log=None) -> Packing:
         i = int(np.flatnonzero(bad)[0])
         raise SceneError(f"packing file '{name}': 'radii' must be > 0 (m): {int(bad.sum())} grain(s) with a zero "
                          f"or negative radius (first: grain {i}, radius {float(rad[i]):.6g} m)")
+    lo_len, hi_len = LENGTH_RANGE
+    bad = (rad < lo_len) | (rad > hi_len)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise SceneError(f"packing file '{name}': 'radii' must lie in [{lo_len:g}, {hi_len:g}] m: {int(bad.sum())} "
+                         f"grain(s) outside (first: grain {i}, radius {float(rad[i]):.6g} m)")
+    bad = np.any(np.abs(pos) > hi_len, axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise SceneError(f"packing file '{name}': 'positions' must lie within ±{hi_len:g} m: {int(bad.sum())} "
+                         f"grain(s) beyond (first: grain {i}, {pos[i].tolist()})")
     x = pos.astype(np.float64)
     r = rad.astype(np.float64)
     derived = []
@@ -485,6 +500,9 @@ def load_packing_file(path, log=None) -> Packing:
                          f"store both, or neither (the box is then derived from the grains)")
     if "box_lo" in z:
         box_lo, box_hi = _vec3(name, "box_lo", z["box_lo"]), _vec3(name, "box_hi", z["box_hi"])
+        if np.any(np.abs(np.concatenate([box_lo, box_hi])) > hi_len):
+            raise SceneError(f"packing file '{name}': 'box_lo' and 'box_hi' must lie within ±{hi_len:g} m, got "
+                             f"box_lo = {_fmt(box_lo)} m, box_hi = {_fmt(box_hi)} m")
     else:
         box_lo = np.array([np.min(x[:, 0] - r), np.min(x[:, 1] - r), np.min(x[:, 2] - r)])
         box_hi = np.array([np.max(x[:, 0] + r), np.max(x[:, 1] + r), np.max(x[:, 2] + r)])

@@ -231,6 +231,10 @@ _FIELDS = [
          "the stable count is an error naming both time steps.", ge=0),
     _bool("run.allow_fast_particles", False, "Allow grain speeds above the lattice Mach limit instead of failing."),
     _num("run.gravity_m_s2", "float", 9.81, "Gravitational acceleration g (m/s²), acting along −z.", ge=0),
+    _num("run.memory_limit_gb", "float", None, "Most memory (GiB, 2³⁰ bytes) the run may plan to use on its device "
+         "(`lbmdem run --plan` prints the plan; `--memory-limit-gb` sets it from the command line). Unset: 90 % of "
+         "the device's memory (a GPU's, or the CPU's physical RAM). A scene whose lattice, DEM or packing stage "
+         "needs more is refused before anything is allocated.", gt=0),
 ]
 
 #: key path -> Field, in documentation order.
@@ -378,6 +382,7 @@ class RunParams:
     dem_substeps: int
     allow_fast_particles: bool
     gravity_m_s2: float
+    memory_limit_gb: float | None
 
 
 @dataclass(frozen=True)

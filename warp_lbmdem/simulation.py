@@ -26,7 +26,7 @@ from .kernels import integrate as ki
 from .kernels import voxelize as vk
 from .errors import SceneError, StabilityError
 from .lbm import FluidModel, FluidSolver
-from .units import LatticeUnits
+from .units import LatticeUnits, check_lattice_drive
 
 __all__ = ["Simulation", "Results", "carman_kozeny_k"]
 
@@ -195,6 +195,7 @@ class Simulation:
             raise SceneError(f"scene.kind {kind!r} is not one of {sorted(builders)}")
         self.frozen = bool(scene.particles.frozen) if kind in ("permeability", "fluidization", "settling_sphere") \
             else True
+        self.memory_plan = self._plan_memory()
         builders[kind]()
         self.initial_fields_used = False
         if initial_fields is not None:
@@ -248,6 +249,24 @@ class Simulation:
         return LatticeUnits.from_grain(d_ref, self.scene.domain.cells_per_diameter, nu=f.kinematic_viscosity_m2_s,
                                        tau=f.tau, rho=f.density_kg_m3)
 
+    def _plan_memory(self):
+        """The run's memory, planned before anything is allocated (warp_lbmdem.memory_plan), logged; a
+        lattice beyond the int32 cell index or a plan beyond the memory limit (run.memory_limit_gb, else
+        90 % of the device's) is refused with a SceneError naming the key that drives it."""
+        from .memory_plan import plan_memory
+
+        sc = self.scene
+        if self.packing is None and sc.kind in ("permeability", "fluidization") and sc.particles.source == "file":
+            self._get_packing()  # (numpy only) the plan needs the packing's box
+        plan = plan_memory(sc, packing=self.packing, device=self.device,
+                           levels=[] if sc.kind == "packing" else [sc.domain.cells_per_diameter])
+        self.log(plan.summary())
+        plan.check()
+        for note in plan.notes:  # a stray grain or an oversized box: the lattice is mostly empty
+            self.log(f"memory plan: note: {note}")
+            warnings.warn(f"memory plan: {note}", RuntimeWarning, stacklevel=3)
+        return plan
+
     def _get_packing(self):
         if self.packing is None:
             self.packing = scene_packing(self.scene, device=self.device, log=self.log)
@@ -256,6 +275,8 @@ class Simulation:
     def _build_bed(self):
         sc = self.scene
         pk = self._get_packing()
+        if self.memory_plan.estimated:  # planned on the box the packing generator would make: now the real one
+            self.memory_plan = self._plan_memory()
         radii = np.asarray(pk.radii, dtype=np.float64)
         pos = np.asarray(pk.positions, dtype=np.float64)
         d = 2.0 * radii
@@ -349,6 +370,8 @@ class Simulation:
                              f"(> 0.03, weakly compressible limit) at fluid.kinematic_viscosity_m2_s = {units.nu:g} "
                              f"and fluid.tau = {units.tau:g}; moving grains cannot use gradient scaling: raise the "
                              f"viscosity (the onset gradient i_c does not depend on it) or lower fluid.tau")
+        check_lattice_drive(drho, sc.fluid.precision, "flow.gradient_steps" if sc.flow.gradient_steps else
+                            "flow.hydraulic_gradient", gradient)
         sgn = 1.0 if sc.flow.direction == "forward" else -1.0
         self.rho_low = 1.0 + 0.5 * sgn * drho
         self.rho_high = 1.0 - 0.5 * sgn * drho
@@ -371,6 +394,8 @@ class Simulation:
         # body force equivalent to the hydraulic gradient: g_body = i g (acceleration)
         acc = sc.flow.hydraulic_gradient * G * self.gradient_scale_for_body_force(units, n)
         self.body_acc_si = acc
+        check_lattice_drive(units.acceleration_to_lattice(acc), sc.fluid.precision, "flow.hydraulic_gradient",
+                            sc.flow.hydraulic_gradient, body_force=True)
         self.fluid_model = FluidModel(shape=self.shape, tau=units.tau, collision=sc.fluid.collision,
                                       magic_lambda=sc.fluid.magic_lambda, precision=sc.fluid.precision,
                                       body_force=(0.0, 0.0, units.acceleration_to_lattice(acc)), psm=not self._sharp(),
@@ -411,6 +436,8 @@ class Simulation:
         self.gradient_scale = min(1.0, 0.02 / max(u_est, 1e-30))
         bf = [0.0, 0.0, 0.0]
         bf[ax] = g_lu * self.gradient_scale
+        check_lattice_drive(bf[ax], sc.fluid.precision, "flow.hydraulic_gradient", sc.flow.hydraulic_gradient,
+                            body_force=True)
         self.body_acc_si = acc * self.gradient_scale
         self.fluid_model = FluidModel(shape=self.shape, tau=units.tau, collision=sc.fluid.collision,
                                       magic_lambda=sc.fluid.magic_lambda, precision=sc.fluid.precision,
@@ -521,7 +548,7 @@ class Simulation:
         elif not moving:
             # frozen grains: cells wholly inside them become bounce-back nodes, which the fused
             # kernel skips (the frozen-bed fast path) and which are stable
-            from .flows import FULLY_COVERED
+            from .coupling import FULLY_COVERED
 
             m.set_solid(self.solid_fraction >= FULLY_COVERED)
         self.moving = bool(moving)

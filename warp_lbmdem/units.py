@@ -10,15 +10,22 @@ Every derived number is a property or method here: Δx, Δt, lattice ν, the con
 factors of velocity, acceleration, pressure, force and torque, and the Mach number of a
 physical velocity.  ``τ ≤ 1/2`` or a predicted ``Ma ≥ 0.1`` raise
 :class:`~warp_lbmdem.errors.StabilityError`; ``0.05 ≤ Ma < 0.1`` warns.
+
+Scene inputs that are finite but extreme (a viscosity of 1e-300, a grain of 1e-290 m) are refused
+before any lattice is sized from them: :func:`check_conversion` checks, in decades, that every
+derived factor lies in :data:`CONVERSION_RANGE` and names the scene key that drives it out
+(:class:`~warp_lbmdem.errors.SceneError`); :func:`check_lattice_drive` refuses a drive too weak for
+the arithmetic's precision to resolve (a hydraulic gradient of 1e-300 would run, silently, at k = 0).
 """
 
 import math
 import warnings
 from dataclasses import dataclass
 
-from .errors import StabilityError
+from .errors import SceneError, StabilityError
 
-__all__ = ["LatticeUnits", "CS", "MA_WARN", "MA_MAX", "check_tau", "omega_minus_from_lambda"]
+__all__ = ["LatticeUnits", "CS", "MA_WARN", "MA_MAX", "check_tau", "omega_minus_from_lambda", "check_conversion",
+           "check_lattice_drive", "CONVERSION_RANGE", "MIN_LATTICE_DRIVE"]
 
 CS = 1.0 / math.sqrt(3.0)  # lattice speed of sound
 MA_WARN = 0.05
@@ -41,6 +48,104 @@ def omega_minus_from_lambda(tau, magic_lambda):
         raise StabilityError(f"TRT magic parameter Lambda must be > 0, got {magic_lambda!r}")
     tau_minus = 0.5 + magic_lambda / (tau - 0.5)
     return 1.0 / tau_minus
+
+
+#: every number the unit conversion derives (Δx, Δt and the velocity, pressure, force, torque and
+#: acceleration factors, SI) must lie in this range: squares and products of it stay finite in float64
+CONVERSION_RANGE = (1e-150, 1e150)
+
+# log10 of each derived factor = Σ coefficient · log10(input) over (Δx, ν, ρ, ν_lattice), with
+# Δt = ν_lattice Δx² / ν: the formula as text and the inputs that enter it
+_FACTORS = {
+    "the cell size Δx": ({"dx": 1}, "m"),
+    "the time step Δt = (τ − ½)Δx²/(3ν)": ({"dx": 2, "nu": -1, "nul": 1}, "s"),
+    "the velocity scale Δx/Δt": ({"dx": -1, "nu": 1, "nul": -1}, "m/s"),
+    "the pressure scale ρΔx²/Δt²": ({"rho": 1, "dx": -2, "nu": 2, "nul": -2}, "Pa"),
+    "the force scale ρΔx⁴/Δt²": ({"rho": 1, "nu": 2, "nul": -2}, "N"),
+    "the torque scale ρΔx⁵/Δt²": ({"rho": 1, "dx": 1, "nu": 2, "nul": -2}, "N m"),
+    "the lattice acceleration factor Δt²/Δx": ({"dx": 3, "nu": -2, "nul": 2}, "s²/m"),
+}
+# a typical value of each input (water, sand at ~10 cells per grain): the input farthest from it (in
+# decades) is named first as the one that drives an out-of-range factor
+_TYPICAL = {"dx": 1e-4, "nu": 1e-6, "rho": 1e3}
+
+
+def check_conversion(dx, nu, tau, rho, length_key="the grain size", cells_per_diameter=None):
+    """Raise SceneError unless every number the conversion derives from Δx, ν, τ and ρ is finite and
+    within :data:`CONVERSION_RANGE` (computed in decades, so nothing overflows on the way).
+
+    The message names the scene key that drives the factor out of range (``fluid.kinematic_viscosity_m2_s``,
+    ``fluid.density_kg_m3``, or ``length_key`` with ``domain.cells_per_diameter`` for Δx) with the range
+    of that key that keeps every factor in range, the others held."""
+    lo, hi = (math.log10(b) for b in CONVERSION_RANGE)
+    check_tau(tau)
+    keys = {"dx": f"{length_key} / domain.cells_per_diameter" + (f" = {cells_per_diameter}" if cells_per_diameter
+                                                               else ""),
+            "nu": "fluid.kinematic_viscosity_m2_s", "rho": "fluid.density_kg_m3"}
+    values = {"dx": dx, "nu": nu, "rho": rho, "nul": (tau - 0.5) / 3.0}
+    for k in ("dx", "nu", "rho"):
+        v = values[k]
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            what = "Δx" if k == "dx" else keys[k]
+            raise SceneError(f"{keys[k]} gives {what} = {v!r}: it must be a positive finite number")
+    logs = {k: math.log10(v) for k, v in values.items()}
+    for name, (coef, unit) in _FACTORS.items():
+        e = sum(c * logs[k] for k, c in coef.items())
+        if lo <= e <= hi:
+            continue
+        drivers = sorted((k for k in coef if k in _TYPICAL),
+                         key=lambda k: -abs(logs[k] - math.log10(_TYPICAL[k])))
+        k = drivers[0]
+        # the range of this input that keeps every factor in range, the other inputs held
+        a, b = -math.inf, math.inf
+        for c2, _ in _FACTORS.values():
+            c = c2.get(k, 0)
+            if not c:
+                continue
+            rest = sum(cc * logs[kk] for kk, cc in c2.items() if kk != k)
+            x1, x2 = (lo - rest) / c, (hi - rest) / c
+            a, b = max(a, min(x1, x2)), min(b, max(x1, x2))
+        if k == "dx":
+            what = f"{keys['dx']} gives Δx = {dx:.4g} m, which"  # (Δx out of range itself: said once)
+            allowed = f"Δx in [{10**a:.3g}, {10**b:.3g}] m" if a <= b else "no Δx"
+            if a <= b and cells_per_diameter:
+                n = cells_per_diameter
+                allowed += f", i.e. {length_key} in [{n * 10**a:.3g}, {n * 10**b:.3g}] m at {n} cells per diameter"
+        else:
+            what = f"{keys[k]} = {values[k]:.4g}"
+            allowed = f"{keys[k]} in [{10**a:.3g}, {10**b:.3g}]" if a <= b else f"no {keys[k]}"
+        others = [keys[kk] for kk in drivers[1:]]
+        made = (f"{keys['dx']} gives Δx = {dx:.4g} m" if coef == {"dx": 1}
+                else f"{what} makes {name} = 1e{e:+.0f} {unit}")
+        raise SceneError(
+            f"{made}, outside the range {CONVERSION_RANGE[0]:g} .. "
+            f"{CONVERSION_RANGE[1]:g} that the unit conversion allows; allowed here: {allowed}"
+            + (f" (with {', '.join(others)} as set)" if others else ""))
+
+
+#: weakest lattice drive a precision resolves, (density difference between pressure faces, body force):
+#: the face densities 1 ± Δρ/2 are compute-precision numbers (fp32: Δρ = 3e-6 gave k 4 % off, 3e-5
+#: 0.4 %, 3e-4 0.004 % on a test bed); a body force adds to the stored deviations f − w (fp16 storage:
+#: 7.5e-14 gave k 98 % off, 7.5e-10 0.4 %; fp32 stayed right to 7.5e-22; fp64's floor is its range)
+MIN_LATTICE_DRIVE = {"fp16": (1e-4, 1e-8), "fp32": (1e-4, 1e-30), "fp64": (1e-11, 1e-280)}
+
+
+def check_lattice_drive(value, precision, key, setting, body_force=False):
+    """Raise SceneError when a lattice drive (``value``: the face density difference, or the body force
+    with ``body_force=True``) is below what ``precision`` resolves (:data:`MIN_LATTICE_DRIVE`); ``key`` =
+    ``setting`` is the scene value that sets it (the drive is proportional to it)."""
+    floor = MIN_LATTICE_DRIVE[precision][1 if body_force else 0]
+    value = abs(float(value))
+    if value >= floor or not (setting > 0):
+        return
+    what = "body force" if body_force else "density difference between the pressure faces"
+    need = setting * floor / value if value > 0 else math.inf
+    allowed = f"{key} ≥ {need:.3g}" if math.isfinite(need) else f"a larger {key}"
+    raise SceneError(
+        f"{key} = {setting:g} drives the lattice with a {what} of {value:.3g}, below the {floor:g} that "
+        f"fluid.precision = {precision!r} resolves (the flow would be lost in rounding); allowed here: {allowed} "
+        f"(Darcy flow: k does not depend on the gradient)" + ("" if precision == "fp64" else
+                                                            ", or fluid.precision = 'fp64'"))
 
 
 @dataclass(frozen=True)

@@ -37,9 +37,9 @@ def frozen_vs_coupled(packing=None, cells_per_diameter=6, viscosity=5e-5, gradie
         push the grains apart (measured: grains moved 6 d50 and k was meaningless).
     extra : further ``key=value`` overrides applied to both runs.
     """
-    from .packing import Packing
-    from .scene import load_scene
-    from .simulation import Simulation
+    from ..packing import Packing
+    from ..scene import load_scene
+    from ..simulation import Simulation
 
     device = wp.get_device(device)
     if isinstance(packing, str):

@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from .coupling import PsmLattice
-from .lbm import FluidModel, FluidSolver
+from ..coupling import PsmLattice
+from ..lbm import FluidModel, FluidSolver
 
 __all__ = [
     "sphere_psm",
@@ -54,7 +54,7 @@ def reference_dir():
     env = os.environ.get("LBMDEM_REFERENCE_DIR")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parent / "data"
+    return Path(__file__).resolve().parents[1] / "data"
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -498,7 +498,7 @@ def random_array_permeability(n_cells_fcc=3, solid_fraction=0.45, cells_per_diam
                             collision=collision, precision=precision, psm_omega=psm_omega, body_force=(g, 0.0, 0.0))
     eps = psm.solid_fraction().astype(np.float64)
     # fixed grains: wholly covered cells are bounce-back nodes (as Simulation does for frozen beds)
-    from .flows import FULLY_COVERED
+    from ..coupling import FULLY_COVERED
 
     model.set_solid(eps >= FULLY_COVERED)
     solver = FluidSolver(model)

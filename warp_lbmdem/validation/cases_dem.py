@@ -17,8 +17,8 @@ import time
 
 import numpy as np
 
-from .dem import DEMSolver, Material, ParticleModel, Wall
-from .errors import LbmDemError
+from ..dem import DEMSolver, Material, ParticleModel, Wall
+from ..errors import LbmDemError
 
 __all__ = [
     "hertz_theory",
@@ -127,7 +127,7 @@ def packing_to_porosity(target=0.40, n_particles=300, tolerance=0.01, seed=3, de
 
     Returns dict(porosity, remeasured, uncertainty, target, max_overlap, packing, seconds).
     """
-    from .packing import measure_porosity, pack
+    from ..packing import measure_porosity, pack
 
     t0 = time.perf_counter()
     p = pack(target, n_particles=n_particles, tolerance=tolerance, seed=seed, device=device, **pack_kw)

@@ -9,7 +9,7 @@ import time
 import numpy as np
 import warp as wp
 
-from .lbm import FluidModel, FluidSolver
+from ..lbm import FluidModel, FluidSolver
 
 __all__ = ["copy_bandwidth", "bench_lbm", "bench_coupled", "format_table"]
 
@@ -188,8 +188,8 @@ def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, vis
     """
     if bed not in ("both", "frozen", "moving"):
         raise ValueError(f"bench coupled: bed must be 'both', 'frozen' or 'moving', got {bed!r}")
-    from .packing import Packing
-    from .scene import SCHEMA, load_scene
+    from ..packing import Packing
+    from ..scene import SCHEMA, load_scene
 
     storages = [x.strip() for x in str(storage).split(",") if x.strip()]
     choices = SCHEMA["fluid.storage"].choices
@@ -225,7 +225,7 @@ def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, vis
 
 
 def _bench_frozen(scene, device, packing, steps, empty_mlups=None):
-    from .simulation import Simulation
+    from ..simulation import Simulation
 
     sim = Simulation(scene, device=device, packing=packing)
     packing = sim.packing
@@ -253,7 +253,7 @@ def _bench_frozen(scene, device, packing, steps, empty_mlups=None):
 
 
 def _bench_moving(scene, device, packing, steps):
-    from .simulation import Simulation
+    from ..simulation import Simulation
 
     sim2 = Simulation(scene, device=device, packing=packing)
     cells = sim2.fluid_model.cell_count
@@ -271,7 +271,7 @@ def lattice_bed(grains, d_touch=1.0e-3, seed=0):
     """A body-centred cubic bed of ``grains`` spheres, d uniform in [0.8, 1.0] d_touch (no overlaps;
     porosity ≈ 0.50): a large bed for throughput benchmarks without a DEM packing run.
     Lateral sides periodic; ``porosity`` is measured analytically over the central region."""
-    from .packing import Packing
+    from ..packing import Packing
 
     rng = np.random.default_rng(seed)
     a = 2.0 * d_touch / math.sqrt(3.0)  # BCC: nearest neighbours at a √3 / 2 = d_touch
@@ -297,8 +297,8 @@ def bench_fluidization(grains=50_000, cells_per_diameter=8, steps=20, device=Non
     (BCC lattice bed, n ≈ 0.5), i = 0.5.  Seconds per coupled step (graphs on CUDA, no
     synchronisation inside), and the split voxelise / fluid / forces / DEM sub-steps from a
     synchronised run, with the fluid stage's MLUPS and the DEM's particle-steps per second."""
-    from .scene import load_scene
-    from .simulation import Simulation
+    from ..scene import load_scene
+    from ..simulation import Simulation
 
     device = wp.get_device(device)
     packing = lattice_bed(int(grains))

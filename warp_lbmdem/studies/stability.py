@@ -24,7 +24,7 @@ Classes:
 * ``unstable``: stopped with :class:`~warp_lbmdem.errors.StabilityError` (non-finite
   populations, ρ ≤ 0, or a speed above the package's guard, Ma 0.3 — or 1.5 × the
   target peak speed where that is higher);
-* ``not converged``: stopped with :class:`~warp_lbmdem.flows.ConvergenceError` (no steady
+* ``not converged``: stopped with :class:`~warp_lbmdem.validation.flows.ConvergenceError` (no steady
   state within ``max_steps``: unsteady flow, or too slow a relaxation).
 
 No run ends in a silent NaN: the guard checks every interval, and a non-finite K is a
@@ -38,9 +38,9 @@ import time
 
 import numpy as np
 
-from .errors import StabilityError
-from .flows import ConvergenceError, sphere_mask
-from .units import CS, MA_MAX
+from ..errors import StabilityError
+from ..validation.flows import ConvergenceError, sphere_mask
+from ..units import CS, MA_MAX
 
 __all__ = ["TAUS", "MACHS", "COLLISIONS", "CLASSES", "reference_case", "run_case", "classify", "stability_map",
            "write_stability", "format_table"]
@@ -67,7 +67,7 @@ def _permeability(state, mask, nu, g):
 
 
 def _march(model, state_a, state_b, nu, g, mask, guard, interval, max_steps, steady_tol, relax_steps):
-    from .lbm import FluidSolver
+    from ..lbm import FluidSolver
 
     solver = FluidSolver(model, threads=1)
     hist = []
@@ -96,7 +96,7 @@ def _march(model, state_a, state_b, nu, g, mask, guard, interval, max_steps, ste
 
 def reference_case(cells=8, solid_fraction=0.216, device=None, max_steps=200000):
     """The TRT τ = 1 fp64 reference: dict(K, field per unit g/ν (u, ρ−1), peak speed per unit g/ν)."""
-    from .lbm import FluidModel
+    from ..lbm import FluidModel
 
     case = _Case(cells, solid_fraction)
     tau = 1.0
@@ -119,7 +119,7 @@ def run_case(ref, tau, mach, collision, precision="fp32", device=None, max_steps
              steady_tol=1e-4, magic_lambda=3.0 / 16.0):
     """One run of the map.  Returns dict(K, error, steps, mach_measured, reynolds); raises StabilityError
     (also for τ ≤ 1/2) or ConvergenceError."""
-    from .lbm import U_MAX_GUARD, FluidModel
+    from ..lbm import U_MAX_GUARD, FluidModel
 
     case = ref["case"]
     n = case.cells
@@ -198,7 +198,7 @@ def write_stability(result, out):
     """stability.csv, stability.png (heat map: rows collision × Ma, columns τ), stability.json."""
     from pathlib import Path
 
-    from .output import atomic_write_json, atomic_write_text, plot_heatmap
+    from ..output import atomic_write_json, atomic_write_text, plot_heatmap
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -275,7 +275,7 @@ def _cmd_stability(args):
     colls = tuple(c.strip() for c in args.collisions.split(",") if c.strip())
     for c in colls:
         if c not in COLLISIONS:
-            from .errors import SceneError
+            from ..errors import SceneError
 
             raise SceneError(f"--collisions: {c!r} is not one of {COLLISIONS}")
     result = stability_map(taus=_floats(args.taus), machs=_floats(args.machs), collisions=colls, cells=args.cells,

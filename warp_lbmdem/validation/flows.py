@@ -10,9 +10,10 @@ import math
 import numpy as np
 import warp as wp
 
-from .errors import LbmDemError, StabilityError
-from .lbm import FluidModel, FluidSolver
-from .units import MA_MAX, CS
+from ..errors import LbmDemError, StabilityError
+from ..lbm import FluidModel, FluidSolver
+from ..coupling import FULLY_COVERED
+from ..units import MA_MAX, CS
 
 __all__ = [
     "ConvergenceError",
@@ -26,7 +27,6 @@ __all__ = [
 ]
 
 
-FULLY_COVERED = 1.0 - 1e-6  # ε above which a cell of a fixed grain becomes a bounce-back node
 NOISE_FLOOR = {"fp64": 1e-12, "fp32": 1e-5, "fp16": 2e-3}
 
 
@@ -208,7 +208,7 @@ def sc_array_psm(cells_per_diameter=16, solid_fraction=0.216, tau=1.0, collision
     measured hydrodynamic force on the sphere), cells, steps, phi, phi_lattice).
     K = F / (6 π μ a U) with F = G L³ the drag a mean pressure gradient G = ρ g balances.
     """
-    from .coupling import PsmLattice
+    from ..coupling import PsmLattice  # noqa: PLC0415
 
     # the periodic cell has an integer side n; the radius is then set so that φ is exact
     n = int(round(cells_per_diameter / (6.0 * solid_fraction / math.pi) ** (1.0 / 3.0)))
@@ -261,7 +261,7 @@ def sc_array_sharp(cells_per_diameter=8, solid_fraction=0.216, tau=1.0, collisio
     Returns dict(K (Zick & Homsy's dimensionless drag from the permeability), cells, steps, phi,
     phi_lattice (solid nodes / n³), links, rules, U, g).
     """
-    from .solid_links import sphere_links
+    from ..solid_links import sphere_links
 
     n = int(round(cells_per_diameter / (6.0 * solid_fraction / math.pi) ** (1.0 / 3.0)))
     a = n * (3.0 * solid_fraction / (4.0 * math.pi)) ** (1.0 / 3.0)

@@ -2,7 +2,7 @@
 
 Every case is a function ``fn(quick: bool, device: str, precision: str | None) -> list[CaseResult]``
 registered with :func:`case`.  It calls the physics that the tests check
-(:mod:`warp_lbmdem.flows`, :mod:`warp_lbmdem.cases_coupling`, :mod:`warp_lbmdem.cases_dem`) —
+(:mod:`warp_lbmdem.validation.flows`, :mod:`warp_lbmdem.validation.cases_coupling`, :mod:`warp_lbmdem.validation.cases_dem`) —
 nothing is computed twice — and turns each measured number into a row: the quantity, its
 reference and where the reference comes from, the error, the tolerance, pass/fail.
 
@@ -22,8 +22,8 @@ command fails: 0 makes every two-sided row fail; it leaves one-sided rows as the
 
 **Adding a case** (e.g. the settling sphere and fluidisation onset, listed in :data:`PLANNED`)::
 
-    # warp_lbmdem/cases_moving.py
-    from .validation import case, row
+    # warp_lbmdem/validation/cases_moving.py
+    from . import case, row
 
     @case("settling_sphere", group="coupling", description="terminal velocity vs Stokes × wall correction")
     def _settling(quick, device, precision):
@@ -31,7 +31,7 @@ command fails: 0 makes every two-sided row fail; it leaves one-sided rows as the
         return [row("settling_sphere", "terminal velocity (lattice)", r["u_t"], r["u_ref"],
                     "Stokes, Faxén/Haberman-Sayre wall factor", 0.05, device=device, settings="...")]
 
-then add ``"warp_lbmdem.cases_moving"`` to :data:`CASE_MODULES` (imported on first use of the
+then add ``"warp_lbmdem.validation.cases_moving"`` to :data:`CASE_MODULES` (imported on first use of the
 registry) and drop the name from :data:`PLANNED`.  ``wall_s`` is filled in by the runner.
 """
 
@@ -42,7 +42,7 @@ import os
 import time
 from dataclasses import dataclass, field
 
-from .errors import SceneError
+from ..errors import SceneError
 
 __all__ = ["CaseResult", "Case", "case", "row", "registry", "CASES", "PLANNED", "CASE_MODULES", "QUICK_DEFAULT",
            "run_cases", "format_table", "select", "results_from_json"]
@@ -50,7 +50,7 @@ __all__ = ["CaseResult", "Case", "case", "row", "registry", "CASES", "PLANNED", 
 TOLERANCE_SCALE_ENV = "LBMDEM_VALIDATE_TOLERANCE_SCALE"
 
 # modules that register further cases with @case (imported by registry()); append yours here
-CASE_MODULES: list[str] = ["warp_lbmdem.cases_moving"]
+CASE_MODULES: list[str] = ["warp_lbmdem.validation.cases_moving"]
 
 # cases the issue asks for whose physics is not in the package yet (selecting one is an input error)
 PLANNED: dict[str, str] = {}
@@ -580,7 +580,7 @@ def cmd_validate(args):
     if args.json:
         from pathlib import Path
 
-        from .output import atomic_write_text
+        from ..output import atomic_write_text
 
         doc = {"command": "lbmdem validate", "quick": bool(args.quick), "precision": args.precision,
                "device": str(dev.alias), "device_name": dev.name, "warp_version": wp.__version__,

@@ -38,13 +38,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SceneError, StabilityError
+from ..errors import SceneError, StabilityError
 
 __all__ = ["parse_sweeps", "settings_grid", "zick_homsy_K", "reference_k", "run_tradeoff", "write_tradeoff",
            "drag_coefficient_from_k", "format_table"]
 
 G = 9.81
-DATA = Path(__file__).resolve().parent / "data"
+DATA = Path(__file__).resolve().parents[1] / "data"
 
 #: short names for labels
 _SHORT = {
@@ -63,7 +63,7 @@ _PREC_RANK = {"fp16": 0, "fp32": 1, "fp64": 2}
 # ---------------------------------------------------------------------------- sweeps
 def parse_sweeps(items):
     """``["domain.cells_per_diameter=6,12", "fluid.collision=trt,bgk"]`` → [(key, [6, 12]), (key, [...])]."""
-    from .scene import SCHEMA, _parse_literal
+    from ..scene import SCHEMA, _parse_literal
 
     out = []
     seen = set()
@@ -183,7 +183,7 @@ def _fineness(scene):
 
 # ---------------------------------------------------------------------------- running
 def _packing_key(scene):
-    from .scene import scene_to_dict
+    from ..scene import scene_to_dict
 
     d = scene_to_dict(scene)
     return repr((d["particles"], d["material"], d["domain"]["lateral"], d["run"]["gravity_m_s2"]))
@@ -196,7 +196,7 @@ def _precompile(sim):
     try:
         for k in sim.fluid_solver._kernels.values():
             wp.load_module(k.module, device=sim.device)
-        from .kernels import reduce
+        from ..kernels import reduce
 
         wp.load_module(reduce, device=sim.device)
     except Exception:  # noqa: BLE001 - timing nicety only
@@ -207,8 +207,8 @@ def run_tradeoff(scene, sweeps, device=None, overrides=None, one_at_a_time=False
     """Run ``scene`` (name, path or Scene) over the settings; returns a dict with ``rows`` and ``reference``."""
     import warp as wp
 
-    from .scene import Scene, load_scene
-    from .simulation import Simulation
+    from ..scene import Scene, load_scene
+    from ..simulation import Simulation
 
     log = log or (lambda msg: None)
     base_overrides = dict(overrides or {})
@@ -316,7 +316,7 @@ _BASE_COLUMNS = ["k_m_s", "K_drag", "dem_substeps", "reference_k_m_s", "error_re
 
 def write_tradeoff(result, out):
     """Write tradeoff.csv, tradeoff.png and tradeoff.json in the folder ``out``; returns the paths."""
-    from .output import atomic_write_json, atomic_write_text, plot_pareto
+    from ..output import atomic_write_json, atomic_write_text, plot_pareto
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -362,7 +362,7 @@ def format_table(result):
 
 # ---------------------------------------------------------------------------- command line
 def _cmd_tradeoff(args):
-    from .scene import parse_set
+    from ..scene import parse_set
 
     sweeps = parse_sweeps(args.sweep or [])
     overrides = parse_set(args.set or [])

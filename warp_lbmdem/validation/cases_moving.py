@@ -5,9 +5,9 @@ Used by ``lbmdem validate`` (registered below) and by ``tests/test_coupled.py``.
 
 from functools import lru_cache
 
-from .scene import load_scene
-from .simulation import Simulation
-from .validation import case, row
+from ..scene import load_scene
+from ..simulation import Simulation
+from . import case, row
 
 __all__ = ["SETTLING_QUICK", "run_settling", "fluidization_overrides", "run_fluidization", "quick_bed"]
 
@@ -53,7 +53,7 @@ def quick_bed(seed=2):
     """The deposited bed the quick fluidisation case uses (300 grains, n = 0.40, periodic sides).
 
     Packed once per process and seed (the callers only read it)."""
-    from .packing import pack
+    from ..packing import pack
 
     return pack(target_porosity=0.40, n_particles=300, lateral="periodic", seed=seed, aspect=3.0, floor_margin=1.0,
                 top_margin=1.5)
