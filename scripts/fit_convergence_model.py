@@ -1,6 +1,6 @@
 """Fit k(N) = k_inf + a N^-p per boundary model to resolution studies (scripts/converge_study.py's JSON
 lines) and write warp_lbmdem/data/convergence_default_bed.json, which single-level runs use for their
-discretisation estimate (warp_lbmdem.ladder.discretisation_estimate_for).
+discretisation estimate (warp_lbmdem.convergence.discretisation_estimate_for).
 
 usage: python scripts/fit_convergence_model.py OUT.json [--k-inf-from BOUNDARY] STUDY.jsonl [...]
 

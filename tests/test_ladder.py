@@ -10,7 +10,8 @@ import pytest
 from warp_lbmdem.bench import lattice_bed
 from warp_lbmdem.cli import main
 from warp_lbmdem.convergence import convergence_study
-from warp_lbmdem.ladder import discretisation_estimate_for, run_ladder
+from warp_lbmdem.convergence import discretisation_estimate_for
+from warp_lbmdem.ladder import run_ladder
 from warp_lbmdem.scene import load_scene
 from warp_lbmdem.simulation import Simulation
 

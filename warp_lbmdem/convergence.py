@@ -61,9 +61,11 @@ origin + ((i, j, k) + 0.5) dx (``origin`` is the lattice corner, as in
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -819,3 +821,35 @@ def prolong_field(values, origin_coarse, dx_coarse, shape_fine, origin_fine, dx_
             fill = np.where(d2c > min_weight, n2 / np.where(d2c > min_weight, d2c, 1.0), 0)
             out[kz, jy, ix] = fill.astype(dtype)
     return out
+
+
+# ---------------------------------------------------------------------------- single levels
+# the default bed's measured convergence per boundary model (scripts/default_bed_convergence.py
+# writes it: levels from 6 to 32 cells/d on the CPU, docs/accuracy.md), as k(N) = k_inf + a N^-p
+CONVERGENCE_DATA = Path(__file__).parent / "data" / "convergence_default_bed.json"
+
+
+def _model_key(scene):
+    f = scene.fluid
+    return f"interpolated:{f.interpolation}" if f.solid_boundary == "interpolated" else f.solid_boundary
+
+
+def discretisation_estimate_for(scene, n=None):
+    """The relative discretisation error of a single run at n cells/d (default the scene's), from the
+    default bed's measured convergence of the scene's boundary model: {"relative": e (k_run ≈
+    k_inf (1 + e)), "basis": text}, or {"relative": nan, "basis": why unknown}."""
+    n = int(scene.domain.cells_per_diameter if n is None else n)
+    key = _model_key(scene)
+    try:
+        data = json.loads(CONVERGENCE_DATA.read_text())
+    except (OSError, ValueError):
+        return {"relative": float("nan"), "basis": "unknown: no measured convergence model is installed"}
+    model = data.get("models", {}).get(key)
+    if model is None:
+        return {"relative": float("nan"), "basis": f"unknown: no measured convergence model for {key}"}
+    lo, hi = model["levels"][0], model["levels"][-1]
+    e = float(discretisation_estimate(n, PowerLaw(model["k_inf"], model["a"], model["p"])))
+    note = "" if lo <= n <= hi else f"; {n} cells/d is outside the measured {lo}-{hi}"
+    return {"relative": e, "basis": f"the default bed's measured convergence with {key} ({lo}-{hi} cells/d, "
+                                    f"docs/accuracy.md): an estimate for other beds{note}; "
+                                    f"lbmdem run --converge measures this sample's own", "model": key}

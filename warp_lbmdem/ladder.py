@@ -233,45 +233,12 @@ def uncertainty_line(summary):
 
 
 # ---------------------------------------------------------------------------- single levels
-# the default bed's measured convergence per boundary model (scripts/default_bed_convergence.py
-# writes it: levels from 6 to 32 cells/d on the CPU, docs/accuracy.md), as k(N) = k_inf + a N^-p
-CONVERGENCE_DATA = Path(__file__).parent / "data" / "convergence_default_bed.json"
-
-
 def default_resolutions(scene):
     """The ladder ``--converge`` runs when the scene names none: the scene's cells per diameter N
     and two finer levels (N, 4N/3, 5N/3, rounded), the ratios that kept the default bed's
     extrapolation within 2 % of its fine-grid limit (docs/accuracy.md)."""
     n = int(scene.domain.cells_per_diameter)
     return [n, int(round(n * 4 / 3)), int(round(n * 5 / 3))]
-
-
-def _model_key(scene):
-    f = scene.fluid
-    return f"interpolated:{f.interpolation}" if f.solid_boundary == "interpolated" else f.solid_boundary
-
-
-def discretisation_estimate_for(scene, n=None):
-    """The relative discretisation error of a single run at n cells/d (default the scene's), from the
-    default bed's measured convergence of the scene's boundary model: {"relative": e (k_run ≈
-    k_inf (1 + e)), "basis": text}, or {"relative": nan, "basis": why unknown}."""
-    from .convergence import PowerLaw, discretisation_estimate
-
-    n = int(scene.domain.cells_per_diameter if n is None else n)
-    key = _model_key(scene)
-    try:
-        data = json.loads(CONVERGENCE_DATA.read_text())
-    except (OSError, ValueError):
-        return {"relative": float("nan"), "basis": "unknown: no measured convergence model is installed"}
-    model = data.get("models", {}).get(key)
-    if model is None:
-        return {"relative": float("nan"), "basis": f"unknown: no measured convergence model for {key}"}
-    lo, hi = model["levels"][0], model["levels"][-1]
-    e = float(discretisation_estimate(n, PowerLaw(model["k_inf"], model["a"], model["p"])))
-    note = "" if lo <= n <= hi else f"; {n} cells/d is outside the measured {lo}-{hi}"
-    return {"relative": e, "basis": f"the default bed's measured convergence with {key} ({lo}-{hi} cells/d, "
-                                    f"docs/accuracy.md): an estimate for other beds{note}; "
-                                    f"lbmdem run --converge measures this sample's own", "model": key}
 
 
 def single_level_line(results):

@@ -1032,7 +1032,7 @@ class Simulation:
             r.extra["measurement_planes"] = list(self.planes) if self.planes else None
             r.extra["relative_change_per_1000_steps"] = change
         if sc.kind in ("permeability", "sphere_array") and self.frozen:
-            from .ladder import discretisation_estimate_for
+            from .convergence import discretisation_estimate_for
 
             r.extra["discretisation"] = discretisation_estimate_for(sc)
             r.extra["solid_boundary"] = sc.fluid.solid_boundary
