@@ -183,20 +183,15 @@ class Simulation:
         self.particles = None
         self.psm = None
         kind = scene.kind
-        builders = {
-            "permeability": self._build_bed,
-            "fluidization": self._build_bed,
-            "sphere_array": self._build_sphere_array,
-            "poiseuille": self._build_channel,
-            "settling_sphere": self._build_settling,
-            "packing": self._build_packing_only,
-        }
-        if kind not in builders:
-            raise SceneError(f"scene.kind {kind!r} is not one of {sorted(builders)}")
+        from .builders import BUILDERS, stages_for
+
+        if kind not in BUILDERS:
+            raise SceneError(f"scene.kind {kind!r} is not one of {sorted(BUILDERS)}")
         self.frozen = bool(scene.particles.frozen) if kind in ("permeability", "fluidization", "settling_sphere") \
             else True
         self.memory_plan = self._plan_memory()
-        builders[kind]()
+        BUILDERS[kind](self)
+        self.stages = stages_for(self)  # what one step runs: model only what the scene requires
         self.initial_fields_used = False
         if initial_fields is not None:
             self.start_from(initial_fields)
@@ -272,70 +267,6 @@ class Simulation:
             self.packing = scene_packing(self.scene, device=self.device, log=self.log)
         return self.packing
 
-    def _build_bed(self):
-        sc = self.scene
-        pk = self._get_packing()
-        if self.memory_plan.estimated:  # planned on the box the packing generator would make: now the real one
-            self.memory_plan = self._plan_memory()
-        radii = np.asarray(pk.radii, dtype=np.float64)
-        pos = np.asarray(pk.positions, dtype=np.float64)
-        d = 2.0 * radii
-        self.d50 = mass_median_diameter(d)
-        ax = sc.domain.flow_axis_index
-        if ax != 2:
-            raise SceneError(f"domain.flow_axis must be 'z' for packed beds (gravity deposits along z), got "
-                             f"{sc.domain.flow_axis!r}")
-        units = self._units(self.d50)
-        lo = np.asarray(pk.box_lo, dtype=np.float64)
-        hi = np.asarray(pk.box_hi, dtype=np.float64)
-        # lateral: an integer number of cells across the packing box (exactly periodic)
-        periodic_lat = sc.domain.lateral == "periodic"
-        n_lat = [max(4, int(round((hi[a] - lo[a]) / units.dx))) for a in (0, 1)]
-        dx = (hi[0] - lo[0]) / n_lat[0]
-        units = LatticeUnits.from_dx(dx, nu=units.nu, tau=units.tau, rho=units.rho)
-        n_lat[1] = max(4, int(round((hi[1] - lo[1]) / dx)))
-        bed_bottom = float(np.min(pos[:, 2] - radii))
-        bed_top = float(np.max(pos[:, 2] + radii))
-        buf = sc.domain.buffer_cells
-        nz = int(math.ceil((bed_top - bed_bottom) / dx)) + 2 * buf
-        origin = np.array([lo[0], lo[1], bed_bottom - buf * dx])
-        self.units = units
-        self.origin = origin
-        self.shape = (n_lat[0], n_lat[1], nz)
-        # measurement planes: the packing's central region (away from floor and free surface)
-        z_a = int(math.floor((pk.region_lo[2] - origin[2]) / dx))
-        z_b = int(math.ceil((pk.region_hi[2] - origin[2]) / dx))
-        z_a = max(z_a, buf + 1)
-        z_b = min(z_b, nz - buf - 2)
-        if z_b - z_a < 2:
-            raise SceneError(f"the packed bed is too short for a permeability measurement at domain.cells_per_diameter "
-                             f"= {sc.domain.cells_per_diameter}: its central region spans {max(z_b - z_a, 0)} cells "
-                             f"between the planes, at least 2 are needed; raise particles.count (a deeper bed) or "
-                             f"domain.cells_per_diameter")
-        self.planes = (z_a, z_b)
-        self.porosity = float(pk.porosity)
-        self.porosity_uncertainty = float(pk.porosity_uncertainty)
-        self._setup_pressure_drive(sc.flow.gradients[0])
-        self.fluid_model = FluidModel(shape=self.shape, tau=units.tau, collision=sc.fluid.collision,
-                                      magic_lambda=sc.fluid.magic_lambda, precision=sc.fluid.precision,
-                                      periodic=(periodic_lat, periodic_lat, False), bc_axis=2, bc_low="pressure",
-                                      bc_high="pressure", rho_low=self.rho_low, rho_high=self.rho_high,
-                                      psm=not self._sharp(),
-                                      psm_weighting=sc.fluid.psm_weighting, psm_omega=sc.fluid.psm_omega,
-                                      moving_solids=self._moving_solids(), fixed_grains=self.frozen,
-                                      psm_exchange=not self.frozen, storage=self._storage(), device=self.device)
-        self.bed_bottom = bed_bottom
-        self.bed_height0 = self._bed_height(pos, radii)
-        box = None
-        if not self.frozen:
-            # DEM box: the packing's lateral box (periodic) and, along z, a porous floor under the
-            # bed and a ceiling two cells below the outlet (walls act on grains only)
-            box = (np.array([lo[0], lo[1], bed_bottom]),
-                   np.array([lo[0] + self.shape[0] * dx, lo[1] + self.shape[1] * dx,
-                             origin[2] + (nz - 2) * dx]))
-        self._init_grains(pos, radii, moving=not self.frozen, box=box, walls="floor_ceiling")
-        self._init_fluid()
-
     def _bed_height(self, pos, radii):
         """Bed surface above the floor: the mean top of the highest 10 % of grains."""
         top = np.sort(pos[:, 2] + radii)
@@ -377,105 +308,6 @@ class Simulation:
         self.rho_high = 1.0 - 0.5 * sgn * drho
         self.hydraulic_gradient_target = gradient
 
-    def _build_sphere_array(self):
-        sc = self.scene
-        phi = sc.particles.solid_fraction
-        a_m = sc.particles.radius_m
-        units = self._units(2.0 * a_m)
-        n = int(round(2.0 * a_m / units.dx / (6.0 * phi / math.pi) ** (1.0 / 3.0)))
-        L = 2.0 * a_m / (6.0 * phi / math.pi) ** (1.0 / 3.0)
-        units = LatticeUnits.from_dx(L / n, nu=units.nu, tau=units.tau, rho=units.rho)
-        self.units = units
-        self.d50 = 2.0 * a_m
-        self.shape = (n, n, n)
-        self.origin = np.zeros(3)
-        self.porosity = 1.0 - phi
-        self.porosity_uncertainty = 0.0
-        # body force equivalent to the hydraulic gradient: g_body = i g (acceleration)
-        acc = sc.flow.hydraulic_gradient * G * self.gradient_scale_for_body_force(units, n)
-        self.body_acc_si = acc
-        check_lattice_drive(units.acceleration_to_lattice(acc), sc.fluid.precision, "flow.hydraulic_gradient",
-                            sc.flow.hydraulic_gradient, body_force=True)
-        self.fluid_model = FluidModel(shape=self.shape, tau=units.tau, collision=sc.fluid.collision,
-                                      magic_lambda=sc.fluid.magic_lambda, precision=sc.fluid.precision,
-                                      body_force=(0.0, 0.0, units.acceleration_to_lattice(acc)), psm=not self._sharp(),
-                                      psm_weighting=sc.fluid.psm_weighting, psm_omega=sc.fluid.psm_omega,
-                                      fixed_grains=True, storage=self._storage(), device=self.device)
-        self.planes = None
-        self._init_grains(np.array([[L / 2, L / 2, L / 2]]), np.array([a_m]), moving=False)
-        self._init_fluid()
-
-    def gradient_scale_for_body_force(self, units, n):
-        """Keep the lattice body force small enough for Ma < 0.05 (Stokes flow is linear)."""
-        i = self.scene.flow.hydraulic_gradient
-        g_lu = units.acceleration_to_lattice(i * G)
-        # a permeability estimate of n²/50 cells² gives U ≈ g K / ν
-        u_est = g_lu * n * n / 50.0 / units.nu_lattice
-        self.gradient_scale = min(1.0, 1e-3 / max(u_est, 1e-30))
-        return self.gradient_scale
-
-    def _build_channel(self):
-        sc = self.scene
-        size = sc.domain.size_m
-        if size is None:
-            raise SceneError("domain.size_m is required for a poiseuille scene")
-        width = min(size[a] for a in sc.domain.lateral_axes)
-        units = self._units(width)
-        self.units = units
-        self.d50 = width
-        ax = sc.domain.flow_axis_index
-        shape = [max(1, int(round(size[a] / units.dx))) for a in range(3)]
-        shape[ax] = 1 if sc.flow.driver == "body_force" else shape[ax]
-        self.shape = tuple(shape)
-        periodic = [False, False, False]
-        periodic[ax] = True
-        acc = sc.flow.hydraulic_gradient * G
-        g_lu = units.acceleration_to_lattice(acc)
-        # scale for Ma: centreline of a square duct ≈ 0.3 g a² / ν
-        u_est = 0.3 * g_lu * (0.5 * min(shape[a] for a in sc.domain.lateral_axes)) ** 2 / units.nu_lattice
-        self.gradient_scale = min(1.0, 0.02 / max(u_est, 1e-30))
-        bf = [0.0, 0.0, 0.0]
-        bf[ax] = g_lu * self.gradient_scale
-        check_lattice_drive(bf[ax], sc.fluid.precision, "flow.hydraulic_gradient", sc.flow.hydraulic_gradient,
-                            body_force=True)
-        self.body_acc_si = acc * self.gradient_scale
-        self.fluid_model = FluidModel(shape=self.shape, tau=units.tau, collision=sc.fluid.collision,
-                                      magic_lambda=sc.fluid.magic_lambda, precision=sc.fluid.precision,
-                                      periodic=tuple(periodic), body_force=tuple(bf), device=self.device)
-        self.origin = np.zeros(3)
-        self.porosity = 1.0
-        self.porosity_uncertainty = 0.0
-        self.planes = None
-        self._init_fluid()
-
-    def _build_settling(self):
-        """One sphere released at rest in a closed box of viscous fluid (walls on every face)."""
-        sc = self.scene
-        size = sc.domain.size_m
-        a_m = sc.particles.radius_m
-        units = self._units(2.0 * a_m)
-        self.units = units
-        self.d50 = 2.0 * a_m
-        self.shape = tuple(max(4, int(round(size[i] / units.dx))) for i in range(3))
-        self.origin = np.zeros(3)
-        self.porosity = float("nan")
-        self.porosity_uncertainty = float("nan")
-        self.planes = None
-        self.fluid_model = FluidModel(shape=self.shape, tau=units.tau, collision=sc.fluid.collision,
-                                      magic_lambda=sc.fluid.magic_lambda, precision=sc.fluid.precision,
-                                      periodic=(False, False, False), psm=True,
-                                      psm_weighting=sc.fluid.psm_weighting, psm_omega=sc.fluid.psm_omega,
-                                      moving_solids=self._moving_solids(), device=self.device)
-        lx, ly, lz = (n * units.dx for n in self.shape)
-        ref = settling_reference(2.0 * a_m, sc.material.density_kg_m3, sc.fluid.density_kg_m3,
-                                 sc.fluid.kinematic_viscosity_m2_s, sc.run.gravity_m_s2)
-        units.check_mach(ref["unbounded_velocity_m_s"], what="expected settling velocity")
-        # released in the upper part of the box, on the axis
-        start = np.array([[0.5 * lx, 0.5 * ly, lz - 2.5 * a_m - 0.1 * lz]])
-        self._init_grains(start, np.array([a_m]), moving=True,
-                          box=(np.zeros(3), np.array([lx, ly, lz])), walls="box")
-        self._init_fluid()
-
     # fluid.storage = "auto" around frozen grains: "fluid" (only the fluid cells' populations stored)
     # where it measured faster, per device type (docs/performance.md, entries 23 and 26: on an H200
     # the default bed at 36 cells/d takes 0.35 ms a step against 0.64 ms with every cell stored; on
@@ -497,16 +329,6 @@ class Simulation:
     def _moving_solids(self):
         """Cells wholly inside moving grains as moving bounce-back nodes (particles.interior)."""
         return (not self.frozen) and self.scene.particles.interior == "bounce_back"
-
-    def _build_packing_only(self):
-        self.fluid_model = None
-        self.units = None
-        self.d50 = self.scene.particles.d50_m
-        self.shape = None
-        self.planes = None
-        pk = self._get_packing()
-        self.porosity = float(pk.porosity)
-        self.porosity_uncertainty = float(pk.porosity_uncertainty)
 
     def _init_fluid(self):
         m = self.fluid_model
@@ -646,42 +468,50 @@ class Simulation:
             self.fluid_state.mark_modified()  # a callback may write f: the next step refills the bounce slots
 
     def _step_work(self, macro, clock=None):
-        """The device work of one step, with no host read: it can be captured in a graph."""
-        psm = self.psm.arrays if self.psm is not None else None
-        moving = getattr(self, "moving", False)
-        if moving:
-            st = self.dem_state
-            m = self.dem_model
-            box_lo, box_len, periodic = m._box_args()
-            self._revoxelise.zero_()
-            wp.launch(vk.moved_beyond, dim=m.count,
-                      inputs=[st.position, self._pos_voxelised, box_len, periodic, REVOXELISE_CELLS * self.units.dx],
-                      outputs=[self._revoxelise], device=self.device)
-            # a grain moved REVOXELISE_CELLS since the last voxelisation: new ε; else keep ε and
-            # refresh U_p and ω (decided on the device: a host read eagerly, a branch in a graph)
-            wp.capture_if(self._revoxelise, on_true=self._revoxelise_grains, on_false=self._refresh_kinematics)
+        """The device work of one step, with no host read: it can be captured in a graph. Runs the
+        stages the scene asked for (``self.stages``, :func:`~warp_lbmdem.builders.stages_for`), in order."""
+        for name in self.stages:
+            getattr(self, f"_stage_{name}")(macro)
             if clock:
-                clock.lap("voxelise")
+                clock.lap(name)
+
+    def _stage_voxelise(self, macro):
+        """Moving grains: a grain that moved REVOXELISE_CELLS since the last voxelisation gets new ε;
+        else ε is kept and U_p and ω refreshed (decided on the device: a host read eagerly, a branch
+        in a graph)."""
+        st = self.dem_state
+        box_lo, box_len, periodic = self.dem_model._box_args()
+        self._revoxelise.zero_()
+        wp.launch(vk.moved_beyond, dim=self.dem_model.count,
+                  inputs=[st.position, self._pos_voxelised, box_len, periodic, REVOXELISE_CELLS * self.units.dx],
+                  outputs=[self._revoxelise], device=self.device)
+        wp.capture_if(self._revoxelise, on_true=self._revoxelise_grains, on_false=self._refresh_kinematics)
+
+    def _stage_fluid(self, macro):
+        """The fused collide-and-stream step (with the solid term of the grains, if any)."""
+        psm = self.psm.arrays if self.psm is not None else None
         self.fluid_solver.step(self.fluid_state, self._spare, macro=macro, psm=psm)
         self.fluid_state, self._spare = self._spare, self.fluid_state
-        if clock:
-            clock.lap("fluid")
-        if moving:
-            u = self.units
-            self.psm.hydrodynamic_forces(st.external_force, st.external_torque, u.force_scale, u.torque_scale)
-            if clock:
-                clock.lap("forces")
-            if self.virtual_mass > 0.0:
-                wp.copy(self._v_start, st.velocity)
-                wp.copy(self._w_start, st.angular_velocity)
-            for _ in range(self.dem_substeps):
-                self.dem_solver.step(st)
-            if self.virtual_mass > 0.0:  # this step's mean accelerations: the next step's virtual-mass terms
-                wp.launch(ki.step_rates, dim=m.count, inputs=[st.velocity, st.angular_velocity, self._v_start,
-                                                               self._w_start, 1.0 / self.units.dt],
-                          outputs=[st.virtual_accel, st.virtual_alpha], device=self.device)
-            if clock:
-                clock.lap("dem")
+
+    def _stage_forces(self, macro):
+        """Hydrodynamic force and torque on each moving grain, into its external force."""
+        st = self.dem_state
+        u = self.units
+        self.psm.hydrodynamic_forces(st.external_force, st.external_torque, u.force_scale, u.torque_scale)
+
+    def _stage_dem(self, macro):
+        """n DEM sub-steps with the hydrodynamic force held; with virtual mass, this step's mean
+        accelerations for the next step's virtual-mass terms."""
+        st = self.dem_state
+        if self.virtual_mass > 0.0:
+            wp.copy(self._v_start, st.velocity)
+            wp.copy(self._w_start, st.angular_velocity)
+        for _ in range(self.dem_substeps):
+            self.dem_solver.step(st)
+        if self.virtual_mass > 0.0:
+            wp.launch(ki.step_rates, dim=self.dem_model.count,
+                      inputs=[st.velocity, st.angular_velocity, self._v_start, self._w_start, 1.0 / self.units.dt],
+                      outputs=[st.virtual_accel, st.virtual_alpha], device=self.device)
 
     def _revoxelise_grains(self):
         st = self.dem_state

@@ -1,0 +1,236 @@
+"""What each scene kind builds (model only what a scene requires): its lattice units, lattice shape,
+fluid model, drive and grains. ``Simulation`` calls the builder of the scene's kind (:data:`BUILDERS`)
+once, then schedules the stages the build asked for (:func:`stages_for`).
+
+Every builder sets on the simulation: ``units``, ``d50``, ``shape``, ``origin``, ``porosity`` (and
+its uncertainty), ``planes`` (the measurement planes, or None), ``fluid_model`` (None for a packing
+only) and, through ``Simulation._init_grains`` / ``_init_fluid``, the grains and the fluid state.
+"""
+
+import math
+
+import numpy as np
+
+from .errors import SceneError
+from .lbm import FluidModel
+from .units import LatticeUnits, check_lattice_drive
+
+__all__ = ["BUILDERS", "stages_for"]
+
+
+def _sim_names():
+    """(G, mass_median_diameter, settling_reference) of the simulation module (imported here, not at the
+    top: the simulation imports this module)."""
+    from .simulation import G, mass_median_diameter, settling_reference
+
+    return G, mass_median_diameter, settling_reference
+
+
+def build_bed(sim):
+    """A packed bed (permeability, fluidization): the packing's box, pressure faces on z, grains frozen or moving."""
+    mass_median_diameter = _sim_names()[1]
+    sc = sim.scene
+    pk = sim._get_packing()
+    if sim.memory_plan.estimated:  # planned on the box the packing generator would make: now the real one
+        sim.memory_plan = sim._plan_memory()
+    radii = np.asarray(pk.radii, dtype=np.float64)
+    pos = np.asarray(pk.positions, dtype=np.float64)
+    d = 2.0 * radii
+    sim.d50 = mass_median_diameter(d)
+    ax = sc.domain.flow_axis_index
+    if ax != 2:
+        raise SceneError(f"domain.flow_axis must be 'z' for packed beds (gravity deposits along z), got "
+                         f"{sc.domain.flow_axis!r}")
+    units = sim._units(sim.d50)
+    lo = np.asarray(pk.box_lo, dtype=np.float64)
+    hi = np.asarray(pk.box_hi, dtype=np.float64)
+    # lateral: an integer number of cells across the packing box (exactly periodic)
+    periodic_lat = sc.domain.lateral == "periodic"
+    n_lat = [max(4, int(round((hi[a] - lo[a]) / units.dx))) for a in (0, 1)]
+    dx = (hi[0] - lo[0]) / n_lat[0]
+    units = LatticeUnits.from_dx(dx, nu=units.nu, tau=units.tau, rho=units.rho)
+    n_lat[1] = max(4, int(round((hi[1] - lo[1]) / dx)))
+    bed_bottom = float(np.min(pos[:, 2] - radii))
+    bed_top = float(np.max(pos[:, 2] + radii))
+    buf = sc.domain.buffer_cells
+    nz = int(math.ceil((bed_top - bed_bottom) / dx)) + 2 * buf
+    origin = np.array([lo[0], lo[1], bed_bottom - buf * dx])
+    sim.units = units
+    sim.origin = origin
+    sim.shape = (n_lat[0], n_lat[1], nz)
+    # measurement planes: the packing's central region (away from floor and free surface)
+    z_a = int(math.floor((pk.region_lo[2] - origin[2]) / dx))
+    z_b = int(math.ceil((pk.region_hi[2] - origin[2]) / dx))
+    z_a = max(z_a, buf + 1)
+    z_b = min(z_b, nz - buf - 2)
+    if z_b - z_a < 2:
+        raise SceneError(f"the packed bed is too short for a permeability measurement at domain.cells_per_diameter "
+                         f"= {sc.domain.cells_per_diameter}: its central region spans {max(z_b - z_a, 0)} cells "
+                         f"between the planes, at least 2 are needed; raise particles.count (a deeper bed) or "
+                         f"domain.cells_per_diameter")
+    sim.planes = (z_a, z_b)
+    sim.porosity = float(pk.porosity)
+    sim.porosity_uncertainty = float(pk.porosity_uncertainty)
+    sim._setup_pressure_drive(sc.flow.gradients[0])
+    sim.fluid_model = FluidModel(shape=sim.shape, tau=units.tau, collision=sc.fluid.collision,
+                                  magic_lambda=sc.fluid.magic_lambda, precision=sc.fluid.precision,
+                                  periodic=(periodic_lat, periodic_lat, False), bc_axis=2, bc_low="pressure",
+                                  bc_high="pressure", rho_low=sim.rho_low, rho_high=sim.rho_high,
+                                  psm=not sim._sharp(),
+                                  psm_weighting=sc.fluid.psm_weighting, psm_omega=sc.fluid.psm_omega,
+                                  moving_solids=sim._moving_solids(), fixed_grains=sim.frozen,
+                                  psm_exchange=not sim.frozen, storage=sim._storage(), device=sim.device)
+    sim.bed_bottom = bed_bottom
+    sim.bed_height0 = sim._bed_height(pos, radii)
+    box = None
+    if not sim.frozen:
+        # DEM box: the packing's lateral box (periodic) and, along z, a porous floor under the
+        # bed and a ceiling two cells below the outlet (walls act on grains only)
+        box = (np.array([lo[0], lo[1], bed_bottom]),
+               np.array([lo[0] + sim.shape[0] * dx, lo[1] + sim.shape[1] * dx,
+                         origin[2] + (nz - 2) * dx]))
+    sim._init_grains(pos, radii, moving=not sim.frozen, box=box, walls="floor_ceiling")
+    sim._init_fluid()
+
+
+def build_sphere_array(sim):
+    """One sphere in a periodic cube (the simple cubic array of Zick & Homsy), driven by a body force."""
+    G = _sim_names()[0]
+    sc = sim.scene
+    phi = sc.particles.solid_fraction
+    a_m = sc.particles.radius_m
+    units = sim._units(2.0 * a_m)
+    n = int(round(2.0 * a_m / units.dx / (6.0 * phi / math.pi) ** (1.0 / 3.0)))
+    L = 2.0 * a_m / (6.0 * phi / math.pi) ** (1.0 / 3.0)
+    units = LatticeUnits.from_dx(L / n, nu=units.nu, tau=units.tau, rho=units.rho)
+    sim.units = units
+    sim.d50 = 2.0 * a_m
+    sim.shape = (n, n, n)
+    sim.origin = np.zeros(3)
+    sim.porosity = 1.0 - phi
+    sim.porosity_uncertainty = 0.0
+    # body force equivalent to the hydraulic gradient: g_body = i g (acceleration)
+    acc = sc.flow.hydraulic_gradient * G * body_force_gradient_scale(sim, units, n)
+    sim.body_acc_si = acc
+    check_lattice_drive(units.acceleration_to_lattice(acc), sc.fluid.precision, "flow.hydraulic_gradient",
+                        sc.flow.hydraulic_gradient, body_force=True)
+    sim.fluid_model = FluidModel(shape=sim.shape, tau=units.tau, collision=sc.fluid.collision,
+                                  magic_lambda=sc.fluid.magic_lambda, precision=sc.fluid.precision,
+                                  body_force=(0.0, 0.0, units.acceleration_to_lattice(acc)), psm=not sim._sharp(),
+                                  psm_weighting=sc.fluid.psm_weighting, psm_omega=sc.fluid.psm_omega,
+                                  fixed_grains=True, storage=sim._storage(), device=sim.device)
+    sim.planes = None
+    sim._init_grains(np.array([[L / 2, L / 2, L / 2]]), np.array([a_m]), moving=False)
+    sim._init_fluid()
+
+
+def body_force_gradient_scale(sim, units, n):
+    G = _sim_names()[0]
+    """Keep the lattice body force small enough for Ma < 0.05 (Stokes flow is linear)."""
+    i = sim.scene.flow.hydraulic_gradient
+    g_lu = units.acceleration_to_lattice(i * G)
+    # a permeability estimate of n²/50 cells² gives U ≈ g K / ν
+    u_est = g_lu * n * n / 50.0 / units.nu_lattice
+    sim.gradient_scale = min(1.0, 1e-3 / max(u_est, 1e-30))
+    return sim.gradient_scale
+
+
+def build_channel(sim):
+    """A duct with walls on the lateral axes, periodic along the flow, driven by a body force (poiseuille)."""
+    G = _sim_names()[0]
+    sc = sim.scene
+    size = sc.domain.size_m
+    if size is None:
+        raise SceneError("domain.size_m is required for a poiseuille scene")
+    width = min(size[a] for a in sc.domain.lateral_axes)
+    units = sim._units(width)
+    sim.units = units
+    sim.d50 = width
+    ax = sc.domain.flow_axis_index
+    shape = [max(1, int(round(size[a] / units.dx))) for a in range(3)]
+    shape[ax] = 1 if sc.flow.driver == "body_force" else shape[ax]
+    sim.shape = tuple(shape)
+    periodic = [False, False, False]
+    periodic[ax] = True
+    acc = sc.flow.hydraulic_gradient * G
+    g_lu = units.acceleration_to_lattice(acc)
+    # scale for Ma: centreline of a square duct ≈ 0.3 g a² / ν
+    u_est = 0.3 * g_lu * (0.5 * min(shape[a] for a in sc.domain.lateral_axes)) ** 2 / units.nu_lattice
+    sim.gradient_scale = min(1.0, 0.02 / max(u_est, 1e-30))
+    bf = [0.0, 0.0, 0.0]
+    bf[ax] = g_lu * sim.gradient_scale
+    check_lattice_drive(bf[ax], sc.fluid.precision, "flow.hydraulic_gradient", sc.flow.hydraulic_gradient,
+                        body_force=True)
+    sim.body_acc_si = acc * sim.gradient_scale
+    sim.fluid_model = FluidModel(shape=sim.shape, tau=units.tau, collision=sc.fluid.collision,
+                                  magic_lambda=sc.fluid.magic_lambda, precision=sc.fluid.precision,
+                                  periodic=tuple(periodic), body_force=tuple(bf), device=sim.device)
+    sim.origin = np.zeros(3)
+    sim.porosity = 1.0
+    sim.porosity_uncertainty = 0.0
+    sim.planes = None
+    sim._init_fluid()
+
+
+def build_settling(sim):
+    """One sphere released at rest in a closed box of viscous fluid (walls on every face)."""
+    settling_reference = _sim_names()[2]
+    sc = sim.scene
+    size = sc.domain.size_m
+    a_m = sc.particles.radius_m
+    units = sim._units(2.0 * a_m)
+    sim.units = units
+    sim.d50 = 2.0 * a_m
+    sim.shape = tuple(max(4, int(round(size[i] / units.dx))) for i in range(3))
+    sim.origin = np.zeros(3)
+    sim.porosity = float("nan")
+    sim.porosity_uncertainty = float("nan")
+    sim.planes = None
+    sim.fluid_model = FluidModel(shape=sim.shape, tau=units.tau, collision=sc.fluid.collision,
+                                  magic_lambda=sc.fluid.magic_lambda, precision=sc.fluid.precision,
+                                  periodic=(False, False, False), psm=True,
+                                  psm_weighting=sc.fluid.psm_weighting, psm_omega=sc.fluid.psm_omega,
+                                  moving_solids=sim._moving_solids(), device=sim.device)
+    lx, ly, lz = (n * units.dx for n in sim.shape)
+    ref = settling_reference(2.0 * a_m, sc.material.density_kg_m3, sc.fluid.density_kg_m3,
+                             sc.fluid.kinematic_viscosity_m2_s, sc.run.gravity_m_s2)
+    units.check_mach(ref["unbounded_velocity_m_s"], what="expected settling velocity")
+    # released in the upper part of the box, on the axis
+    start = np.array([[0.5 * lx, 0.5 * ly, lz - 2.5 * a_m - 0.1 * lz]])
+    sim._init_grains(start, np.array([a_m]), moving=True,
+                      box=(np.zeros(3), np.array([lx, ly, lz])), walls="box")
+    sim._init_fluid()
+
+
+def build_packing_only(sim):
+    """A packing only (DEM deposition, no fluid)."""
+    sim.fluid_model = None
+    sim.units = None
+    sim.d50 = sim.scene.particles.d50_m
+    sim.shape = None
+    sim.planes = None
+    pk = sim._get_packing()
+    sim.porosity = float(pk.porosity)
+    sim.porosity_uncertainty = float(pk.porosity_uncertainty)
+
+
+BUILDERS = {
+    "permeability": build_bed,
+    "fluidization": build_bed,
+    "sphere_array": build_sphere_array,
+    "poiseuille": build_channel,
+    "settling_sphere": build_settling,
+    "packing": build_packing_only,
+}
+
+
+def stages_for(sim):
+    """The stages one step of this simulation runs, in order: a packing has none; a fluid without grains
+    or with frozen grains only the fluid step (its grains were voxelised once, their forces and the DEM
+    are never computed); moving grains add the voxelisation before it and the hydrodynamic forces and the
+    DEM sub-steps after it."""
+    if sim.fluid_model is None:
+        return ()
+    if getattr(sim, "moving", False):
+        return ("voxelise", "fluid", "forces", "dem")
+    return ("fluid",)
