@@ -51,6 +51,16 @@ VARIANTS = {
     "sharp_bounce_back_fluid_storage": dict(BED, solid=True, mask=True, fluid_storage=True),
     "sharp_cli_fp16": dict(BED, solid=True, mask=True, interpolation="cli", precision="fp16"),
     "frozen_64regs": dict(BED, solid=True, psm=True, fixed_grains=True, exchange=False, mask=True, max_registers=64),
+    # operators the variants above leave out (docs/kernel_operators.md): BGK, Guo forcing, the
+    # macroscopic output, a velocity face, the PSM momentum exchange of grains at rest, a sphere array
+    "empty_bgk": dict(BOX, collision="bgk"),
+    "empty_force_macro": dict(BOX, force=True, macro=True),
+    "inlet_velocity_fp16": dict(BED, bc_low="velocity", precision="fp16"),
+    "psm_array_exchange": dict(BOX, solid=True, psm=True, fixed_grains=True, mask=True, force=True),
+    "psm_array_source_eps": dict(BOX, solid=True, psm=True, fixed_grains=True, mask=True, force=True,
+                                 psm_omega="source", psm_weighting="epsilon"),
+    "sharp_cli_force_bgk": dict(BOX, solid=True, mask=True, interpolation="cli", force=True, collision="bgk"),
+    "moving_macro_source": dict(BED, psm=True, moving_solid=True, macro=True, psm_omega="source"),
 }
 
 
