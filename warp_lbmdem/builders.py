@@ -202,6 +202,67 @@ def build_settling(sim):
     sim._init_fluid()
 
 
+def image_planes(n_sample, buffer_cells):
+    """The measurement planes of an image sample of ``n_sample`` voxel layers along the flow after
+    ``buffer_cells`` fluid layers: a sixth of the sample (at least 1 layer) left out at each end (the
+    inlet and outlet disturbances), (z_a, z_b) = (buf + m, buf + n − m), m = max(1, n // 6)."""
+    m = max(1, n_sample // 6)
+    return buffer_cells + m, buffer_cells + n_sample - m
+
+
+def build_image(sim):
+    """A segmented 3-D image (scene.kind = "image"): one cell a voxel, the solid voxels bounce-back nodes,
+    fluid buffers before and after the sample, pressure faces on the lattice's z (the image is turned so
+    that domain.flow_axis is z: warp_lbmdem.image.lattice_axes), lateral walls or periodic."""
+    from .image import lattice_axes, percolating_pores
+
+    sc = sim.scene
+    img = sim._get_image()
+    ax = sim.flow_axis if getattr(sim, "flow_axis", None) is not None else sc.domain.flow_axis_index
+    periodic_lat = sc.domain.lateral == "periodic"
+    oriented = img.oriented(ax)  # (nz, ny, nx), the flow along z
+    connected, n_conn = percolating_pores(oriented, periodic_lat, where=f"image '{img.source}'")
+    if sc.image.tensor and getattr(sim, "flow_axis", None) is None:  # the tensor's other runs: refused now, not later
+        for other in range(3):
+            if other != ax:
+                percolating_pores(img.oriented(other), periodic_lat,
+                                  where=f"image '{img.source}' (image.tensor: along {'xyz'[other]})")
+    ns, ny, nx = oriented.shape
+    buf = sc.domain.buffer_cells
+    z_a, z_b = image_planes(ns, buf)
+    if z_b - z_a < 2:
+        raise SceneError(f"the image is {ns} voxels long along domain.flow_axis = '{'xyz'[ax]}': too short for a "
+                         f"permeability measurement (the planes inside it, a sixth of it from each end, are "
+                         f"{z_b - z_a} cells apart; at least 2 are needed, an image at least 4 voxels long)")
+    f = sc.fluid
+    units = LatticeUnits.from_dx(img.voxel_size_m, nu=f.kinematic_viscosity_m2_s, tau=f.tau, rho=f.density_kg_m3)
+    solid = np.zeros((ns + 2 * buf, ny, nx), dtype=bool)
+    solid[buf:buf + ns] = ~connected  # isolated and dead-end pores (no flow) are solid too
+    sim.units = units
+    sim.shape = (nx, ny, ns + 2 * buf)
+    sim.origin = np.array([0.0, 0.0, -buf * units.dx])
+    sim.d50 = img.equivalent_diameter_m()
+    sim.planes = (z_a, z_b)
+    sim.porosity = img.porosity
+    sim.porosity_uncertainty = 0.0
+    sim.lattice_axes = lattice_axes(ax)
+    sim.image_info = {
+        "source": img.source, "shape_zyx": list(img.solid.shape), "voxel_size_m": img.voxel_size_m,
+        "solid_labels": list(img.solid_labels), "flow_axis": "xyz"[ax],
+        "lattice_axes": "".join("xyz"[a] for a in sim.lattice_axes),
+        "porosity": img.porosity, "connected_porosity": n_conn,
+        "equivalent_diameter_m": sim.d50, "solid_boundary": "bounce_back (voxels)",
+        "measurement_planes_in_sample": [z_a - buf, z_b - buf], "buffer_cells": buf,
+    }
+    sim._setup_pressure_drive(sc.flow.gradients[0])
+    sim.fluid_model = FluidModel(shape=sim.shape, tau=units.tau, collision=f.collision, magic_lambda=f.magic_lambda,
+                                 precision=f.precision, periodic=(periodic_lat, periodic_lat, False), bc_axis=2,
+                                 bc_low="pressure", bc_high="pressure", rho_low=sim.rho_low, rho_high=sim.rho_high,
+                                 solid=solid, storage=sim._storage(), device=sim.device)
+    sim.solid_fraction = solid.astype(np.float32)
+    sim._init_fluid()
+
+
 def build_packing_only(sim):
     """A packing only (DEM deposition, no fluid)."""
     sim.fluid_model = None
@@ -221,6 +282,7 @@ BUILDERS = {
     "poiseuille": build_channel,
     "settling_sphere": build_settling,
     "packing": build_packing_only,
+    "image": build_image,
 }
 
 

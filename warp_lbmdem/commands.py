@@ -51,7 +51,7 @@ def _cmd_run(args):
         return 0
     results, folder = run_scene(scene, out, device=args.device, resume=args.resume, overwrite=args.overwrite,
                                 progress=not args.quiet, log=say)
-    if results.kind in ("permeability", "fluidization", "sphere_array", "poiseuille"):
+    if results.kind in ("permeability", "fluidization", "sphere_array", "poiseuille", "image"):
         print(f"k = {results.k_m_s:.4g} m/s   K = {results.K_m2:.4g} m²   porosity = {results.porosity:.4f}"
               f"   Re = {results.reynolds:.3g}   Ma = {results.mach:.3g}   steps = {results.steps}"
               f"   converged = {results.converged}   ({results.wall_time_s:.1f} s on {results.device})")

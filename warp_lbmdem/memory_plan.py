@@ -144,6 +144,8 @@ class Geometry:
     file: str | None = None
     stray: str | None = None  # a grain far from the others, when there is one
     notes: list = field(default_factory=list)
+    image_shape: tuple | None = None  # image: the sample's (nz, ny, nx) with the flow along z
+    image_porosity: float | None = None
 
 
 def _grading_moments(p):
@@ -306,6 +308,11 @@ def _level(scene, geo, cpd, cuda) -> LevelPlan:
         elif kind == "settling_sphere":
             shape = tuple(max(4, _whole(round(s / dx)) if math.isfinite(s / dx) else math.inf)
                           for s in scene.domain.size_m)
+        elif kind == "image":  # one cell a voxel, the flow along z, the buffers on z
+            nz, ny, nx = geo.image_shape
+            buf_z = 2 * scene.domain.buffer_cells
+            dx = scene.image.voxel_size_m
+            shape = (nx, ny, nz + buf_z)
         else:  # pragma: no cover (packing has no lattice)
             raise AssertionError(kind)
     cells = 1
@@ -318,7 +325,29 @@ def _level(scene, geo, cpd, cuda) -> LevelPlan:
     return _level_bytes(scene, geo, cpd, cuda, shape, dx, cells, buf_z)
 
 
+def _image_level_bytes(scene, geo, cpd, cuda, shape, dx, cells, buf_z) -> LevelPlan:
+    """An image: fixed bounce-back voxels (flags, the link mask or the fluid-storage layout), no grains."""
+    f = scene.fluid
+    S = _STORE[f.precision]
+    C = 8 if f.precision == "fp64" else 4
+    nx, ny, nz = shape
+    storage = f.storage if f.storage != "auto" else ("fluid" if cuda else "lattice")
+    fluid_cells = cells * geo.image_porosity if geo.image_porosity is not None else cells
+    columns = max(fluid_cells, 1.0) if storage == "fluid" else cells
+    parts = {"fluid": 2.0 * Q * columns * S + 2.0 * cells * 4 * C}
+    if storage == "fluid":
+        parts["lattice"] = cells + 4.0 * fluid_cells + 8.0 * math.ceil(nx / 32) * ny * nz
+    else:
+        parts["lattice"] = cells + 4.0 * cells
+    # host: the image (bool + its segmentation), the solid flags, Simulation.solid_fraction (float32)
+    host = 2.0 * cells + 4.0 * cells + (4.0 * fluid_cells + cells / 8.0 if storage == "fluid" else 0.0)
+    return LevelPlan(cpd, shape, dx, cells, {k: int(v) for k, v in parts.items()}, host=int(host),
+                     build=int(STATE_BUILD_BYTES * cells), fluid_cells=fluid_cells, buffer_cells_z=buf_z)
+
+
 def _level_bytes(scene, geo, cpd, cuda, shape, dx, cells, buf_z) -> LevelPlan:
+    if scene.kind == "image":
+        return _image_level_bytes(scene, geo, cpd, cuda, shape, dx, cells, buf_z)
     c = _config(scene, cuda)
     f = scene.fluid
     S = _STORE[f.precision]
@@ -473,7 +502,8 @@ class MemoryPlan:
         for lv in self.levels:
             parts = ", ".join(f"{k} {_size(v)}" for k, v in lv.parts.items() if v)
             host = f"; host arrays {_size(lv.host)}, building +{_size(lv.build)}" if lv.host + lv.build else ""
-            lines.append(f"  level {lv.cells_per_diameter} cells/d: lattice "
+            name = "image (one cell a voxel)" if sc.kind == "image" else f"level {lv.cells_per_diameter} cells/d"
+            lines.append(f"  {name}: lattice "
                          f"{' x '.join(_cells_text(n) for n in lv.shape)} = {_cells_text(lv.cells)} cells "
                          f"(Δx = {lv.dx * 1e6:.4g} µm, Δt = {self._dt(lv):.3g} s), ~{_size(lv.peak(not self.cuda))} "
                          f"({parts}{host})")
@@ -562,6 +592,11 @@ class MemoryPlan:
         out = []
         unfit = set()  # suggestions with no value in their allowed range that would fit
         cpd_text = None
+        if kind == "image":
+            buf_text = self._buffer_text(lv, set())
+            crop = (f"crop the image (image.file, {' x '.join(str(n) for n in g.image_shape)} voxels with the flow "
+                    f"along z: one lattice cell a voxel, domain.cells_per_diameter does not apply)")
+            return "; or ".join([t for t in (buf_text, crop) if t])
         if kind != "packing":
             fit = self._largest(lambda v: self._fits(sc, v), 4, cpd - 1)
             cpd_text = (f"lower domain.cells_per_diameter = {cpd} (the lattice's cells grow as its cube; allowed 4..64"
@@ -657,7 +692,8 @@ class MemoryPlan:
         return text
 
 
-def plan_memory(scene, packing=None, device=None, levels=None, device_info=None) -> MemoryPlan:
+def plan_memory(scene, packing=None, device=None, levels=None, device_info=None, image_shape=None,
+                image_porosity=None) -> MemoryPlan:
     """Plan a scene's memory before anything is allocated.
 
     packing : the Packing the run will use (its box and grains), or None: a packing file named by the
@@ -666,6 +702,8 @@ def plan_memory(scene, packing=None, device=None, levels=None, device_info=None)
     device : the Warp device (name or Device) whose memory bounds the run.
     levels : cells per diameter to plan (default: run.resolutions, else domain.cells_per_diameter).
     device_info : (total bytes or None, alias, is_cuda) instead of asking Warp (tests, re-planning).
+    image_shape : scene.kind = "image": the sample's (nz, ny, nx) turned so that the flow runs along z
+        (default: read from image.file, turned by domain.flow_axis); image_porosity its pore fraction.
     """
     kind = scene.kind
     total, alias, cuda = device_info if device_info is not None else device_memory(device)
@@ -689,6 +727,21 @@ def plan_memory(scene, packing=None, device=None, levels=None, device_info=None)
     elif kind == "packing":
         geo = _bed_geometry(scene, None)
         levels = []
+    elif kind == "image":
+        levels = levels[:1]  # one lattice: the image's (run.resolutions does not apply)
+        if scene.image.voxel_size_m is None:
+            raise SceneError("image.voxel_size_m is required when scene.kind = 'image'")
+        if image_shape is None:
+            from .image import load_image, planned_orientation
+
+            img = load_image(scene.image)  # (numpy) the voxels: the shape and the pore fraction
+            image_shape = planned_orientation(img.solid.shape, scene)
+            image_porosity = img.porosity
+        n_s = int(image_shape[0])
+        buf = scene.domain.buffer_cells
+        fluid = None if image_porosity is None else (image_porosity * n_s + 2 * buf) / (n_s + 2 * buf)
+        geo = Geometry(d_ref=scene.reference_diameter_m, length_key="image.voxel_size_m",
+                       image_shape=tuple(int(n) for n in image_shape), image_porosity=fluid)
     packing_bytes = 0
     if kind in ("permeability", "fluidization", "packing") and p.source == "generate" and packing is None:
         packing_bytes = _packing_bytes(scene)

@@ -268,7 +268,8 @@ def _velocity_slice(sim):
     ny = vel.shape[1]
     j = ny // 2
     v = vel[:, j, :, :] * (sim.units.velocity_scale / getattr(sim, "gradient_scale", 1.0))  # (nz, nx, 3) m/s
-    eps = sim.solid_fraction[:, j, :] if sim.psm is not None else np.zeros(v.shape[:2])
+    sf = getattr(sim, "solid_fraction", None)
+    eps = sf[:, j, :] if sf is not None else np.zeros(v.shape[:2])
     return j, v, eps
 
 

@@ -46,6 +46,7 @@ __all__ = [
     "ParticleParams",
     "FlowParams",
     "RunParams",
+    "ImageParams",
     "load_scene",
     "scene_from_dict",
     "parse_set",
@@ -60,7 +61,10 @@ __all__ = [
 #: Reference density for the specific gravity: rho_s = G_s * WATER_DENSITY_KG_M3.
 WATER_DENSITY_KG_M3 = 1000.0
 
-KINDS = ("permeability", "packing", "sphere_array", "poiseuille", "settling_sphere", "fluidization")
+KINDS = ("permeability", "packing", "sphere_array", "poiseuille", "settling_sphere", "fluidization", "image")
+
+#: the axis orders an image array may have (the numpy array's axes, first to last)
+AXIS_ORDERS = ("zyx", "xyz", "xzy", "yxz", "yzx", "zxy")
 
 # ---------------------------------------------------------------------------
 # The schema: one row per key
@@ -181,7 +185,7 @@ _FIELDS = [
     _enum("fluid.interpolation", ("cli", "linear", "quadratic"), "Interpolated bounce-back rule of fluid.solid_boundary = \"interpolated\": \"cli\", the central linear interpolation of Ginzburg & d'Humières (2003), whose steady flow with TRT does not depend on τ; or Bouzidi, Firdaouss & Lallemand's (2001) \"linear\" or \"quadratic\" rules (their k moves with τ: docs/accuracy.md)."),
     _enum("fluid.storage", ("auto", "lattice", "fluid"), "Where the populations live around grains that do not move: every lattice cell, or only the fluid cells (\"fluid\": the cells wholly inside grains take no memory; same results bit for bit). \"auto\" picks the faster for the device (docs/performance.md)."),
     # [domain]
-    _num("domain.cells_per_diameter", "int", 8, "Lattice cells across the reference diameter (d50 of the grains; the sphere diameter 2·radius_m for sphere_array/settling_sphere; the narrowest lateral width of size_m for poiseuille).", ge=4, le=64),
+    _num("domain.cells_per_diameter", "int", 8, "Lattice cells across the reference diameter (d50 of the grains; the sphere diameter 2·radius_m for sphere_array/settling_sphere; the narrowest lateral width of size_m for poiseuille). Not used by scene.kind = \"image\": one cell a voxel, Δx = image.voxel_size_m.", ge=4, le=64),
     _enum("domain.flow_axis", ("z", "x", "y"), "Axis of the mean flow (and of the bed height). Gravity acts along −z."),
     _enum("domain.lateral", ("periodic", "walls"), "Boundaries on the two axes normal to the flow: periodic (bulk soil) or bounce-back walls (a permeameter / duct / closed box)."),
     _num("domain.buffer_cells", "int", 4, "Fluid-only cells before and after the bed along the flow axis.", ge=0),
@@ -235,6 +239,17 @@ _FIELDS = [
          "(`lbmdem run --plan` prints the plan; `--memory-limit-gb` sets it from the command line). Unset: 90 % of "
          "the device's memory (a GPU's, or the CPU's physical RAM). A scene whose lattice, DEM or packing stage "
          "needs more is refused before anything is allocated.", gt=0),
+    # [image]
+    _str("image.file", None, "Segmented 3-D image whose voxels are the solid of scene.kind = \"image\" (one lattice cell a voxel). Relative paths are relative to the scene file. From Python, Simulation(scene, image=array) takes a numpy array instead."),
+    _enum("image.format", ("auto", "npy", "npz", "raw", "tiff"), "Image file format: \"auto\" from the extension (.npy, .npz, .raw/.bin, .tif/.tiff); \"raw\" is headerless C-order voxels (image.shape, image.dtype, image.byte_order); \"tiff\" needs the tifffile package."),
+    _str("image.npz_key", None, "Array of an .npz image file (default: its only array)."),
+    _num("image.shape", "int_list", None, "Raw image: the array's 3 axis lengths in image.axis_order (C order: the last varies fastest); the file must hold exactly their product × the dtype's size bytes.", ge=1),
+    _enum("image.dtype", ("uint8", "uint16", "int16", "int32", "uint32", "float32", "float64"), "Raw image: the voxel type."),
+    _enum("image.byte_order", ("little", "big"), "Raw image: byte order of multi-byte voxels."),
+    _num("image.voxel_size_m", "float", None, "Voxel edge (m) = the lattice Δx (domain.cells_per_diameter is not used for images).", gt=0),
+    _num("image.solid_labels", "int_list", (1,), "Voxel values that are solid (a bool image: true is label 1); every other value is pore."),
+    _enum("image.axis_order", AXIS_ORDERS, "What the image array's axes are, first to last (\"zyx\": image[z, y, x], the numpy convention of a stack of z slices)."),
+    _bool("image.tensor", False, "Image samples: also run the flow along the two other axes and report the permeability tensor k_tensor_m_s (column j from the run driven along j), its symmetry, principal values and directions, and the anisotropy ratio in results.json (extra.tensor)."),
 ]
 
 #: key path -> Field, in documentation order.
@@ -386,6 +401,20 @@ class RunParams:
 
 
 @dataclass(frozen=True)
+class ImageParams:
+    file: str | None
+    format: str
+    npz_key: str | None
+    shape: tuple | None
+    dtype: str
+    byte_order: str
+    voxel_size_m: float | None
+    solid_labels: tuple
+    axis_order: str
+    tensor: bool
+
+
+@dataclass(frozen=True)
 class Scene:
     """A validated scene. ``scene.<section>.<key>`` mirrors the TOML ``[section] key``."""
 
@@ -396,6 +425,7 @@ class Scene:
     particles: ParticleParams
     flow: FlowParams
     run: RunParams
+    image: ImageParams
     #: where the scene came from (file path, or "<dict>"); not part of the scene's value
     source: str | None = field(default=None, compare=False)
 
@@ -423,6 +453,8 @@ class Scene:
         if k == "poiseuille":
             s = self.domain.size_m
             return min(s[a] for a in self.domain.lateral_axes)
+        if k == "image":  # one cell a voxel: cells_per_diameter voxels
+            return (self.image.voxel_size_m or math.nan) * self.domain.cells_per_diameter
         return self.particles.d50_m
 
     @property
@@ -448,6 +480,7 @@ _SECTION_CLASSES = {
     "particles": ParticleParams,
     "flow": FlowParams,
     "run": RunParams,
+    "image": ImageParams,
 }
 
 # The dataclasses and the schema must list the same keys, in the same order.
@@ -633,7 +666,7 @@ def _validate_value(f: Field, value):
 
 # the drivers each scene kind implements (the first is what flow.driver = "auto" resolves to)
 KIND_DRIVERS = {"permeability": ("pressure",), "fluidization": ("pressure",), "sphere_array": ("body_force",),
-                "poiseuille": ("body_force",), "settling_sphere": (), "packing": ()}
+                "poiseuille": ("body_force",), "settling_sphere": (), "packing": (), "image": ("pressure",)}
 
 # keys an earlier version had, with what replaces them (an unknown-key message says so)
 REMOVED_KEYS = {
@@ -698,7 +731,7 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None) -> None:
                              "particles.source = 'generate' and particles.frozen = true")
 
     if v["fluid.storage"] == "fluid":
-        fixed = kind == "sphere_array" or (kind in ("permeability", "fluidization") and v["particles.frozen"])
+        fixed = kind in ("sphere_array", "image") or (kind in ("permeability", "fluidization") and v["particles.frozen"])
         if not fixed:
             raise SceneError(f"fluid.storage = 'fluid' stores the fluid cells around grains that do not move: it "
                              f"needs scene.kind 'permeability' or 'fluidization' with particles.frozen = true, or "
@@ -711,6 +744,10 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None) -> None:
         what = (f"the drivers it implements: {', '.join(repr(d) for d in drivers)} (or 'auto')" if drivers
                 else "it has no imposed flow: leave flow.driver unset ('auto')")
         raise SceneError(f"flow.driver = {v['flow.driver']!r} is not implemented for scene.kind = '{kind}': use {what}")
+
+    if v["image.tensor"] and kind != "image":
+        raise SceneError(f"image.tensor runs an image sample along x, y and z: it needs scene.kind = 'image', "
+                         f"got '{kind}'")
 
     def need(key, why):
         if v[key] is None:
@@ -729,12 +766,57 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None) -> None:
             raise SceneError(f"particles.radius_m must be < half the smallest box side ({min(size) / 2}), got {r}")
     elif kind == "poiseuille":
         need("domain.size_m", "channel size [lx, ly, lz]")
+    elif kind == "image":
+        _check_image(v)
     elif kind == "fluidization":
         if v["domain.flow_axis"] != "z" or v["flow.direction"] != "forward":
             raise SceneError(
                 "scene.kind = 'fluidization' needs upward flow against gravity: domain.flow_axis = 'z' and "
                 f"flow.direction = 'forward', got flow_axis {v['domain.flow_axis']!r}, direction {v['flow.direction']!r}"
             )
+
+
+def _check_image(v: dict[str, Any]) -> None:
+    """scene.kind = "image": the voxel size, the file (exists; a raw file's size against image.shape ×
+    image.dtype; tiff only with tifffile). What needs the voxels (3 axes, pore voxels, percolation along
+    the flow axis) is checked when the image is read (warp_lbmdem.image), before anything is allocated."""
+    if v["image.voxel_size_m"] is None:
+        raise SceneError("image.voxel_size_m is required when scene.kind = 'image' (the voxel edge, m: the "
+                         "lattice has one cell a voxel)")
+    fmt = v["image.format"]
+    path = v["image.file"]
+    if path is None:
+        return  # from Python: Simulation(scene, image=array); a run without either is refused when built
+    p = Path(path)
+    if fmt == "auto":
+        ext = {".npy": "npy", ".npz": "npz", ".raw": "raw", ".bin": "raw", ".tif": "tiff", ".tiff": "tiff"}
+        if p.suffix.lower() not in ext:
+            raise SceneError(f"image.format: cannot tell the format of image.file '{path}' from its extension "
+                             f"({p.suffix or 'none'}): set image.format to 'npy', 'npz', 'raw' or 'tiff'")
+        fmt = ext[p.suffix.lower()]
+    if not p.is_file():
+        raise SceneError(f"image.file: cannot read image file '{path}': no such file ({p})")
+    v["image.file"] = str(p.resolve())
+    if fmt == "tiff":
+        try:
+            import tifffile  # noqa: F401
+        except ImportError:
+            raise SceneError(f"image.file '{path}' is a TIFF image: reading it needs the tifffile package "
+                             f"(pip install tifffile), or save it as .npy") from None
+    if fmt == "raw":
+        shape = v["image.shape"]
+        if shape is None or len(shape) != 3:
+            raise SceneError(f"image.shape is required for a raw image.file '{path}': its 3 axis lengths in "
+                             f"image.axis_order, got {None if shape is None else list(shape)}")
+        size = 1
+        for n in shape:
+            size *= n
+        item = {"uint8": 1, "uint16": 2, "int16": 2, "int32": 4, "uint32": 4, "float32": 4, "float64": 8}
+        need = size * item[v["image.dtype"]]
+        have = p.stat().st_size
+        if have != need:
+            raise SceneError(f"image.shape = {list(shape)} with image.dtype = {v['image.dtype']!r} needs {need:,} "
+                             f"bytes, but the raw image.file '{path}' has {have:,} bytes")
 
 
 def _build(values: dict[str, Any], source: str | None) -> Scene:
@@ -766,10 +848,11 @@ def scene_from_dict(data: Mapping, overrides=None, *, source: str | None = None,
                 flat[key] = value
 
     base = Path(base_dir) if base_dir is not None else None
-    if base is not None and isinstance(flat.get("particles.file"), str):
-        p = Path(flat["particles.file"])
-        if not p.is_absolute():
-            flat["particles.file"] = str(base / p)
+    for fkey in ("particles.file", "image.file"):
+        if base is not None and isinstance(flat.get(fkey), str):
+            p = Path(flat[fkey])
+            if not p.is_absolute():
+                flat[fkey] = str(base / p)
 
     where = f" (in scene file '{source}')" if source and source != "<dict>" else ""
     overridden = set()
@@ -888,6 +971,7 @@ def scene_reference_markdown() -> str:
         '`particles.source = "file"` needs `particles.file`; `flow.driver` must be one the scene kind implements (permeability and fluidization: `"pressure"`; sphere_array and poiseuille: `"body_force"`; `"auto"` picks it); '
         "`run.min_steps ≤ run.max_steps`; `sphere_array` needs `particles.solid_fraction`, `particles.radius_m` and "
         "periodic lateral boundaries; `settling_sphere` needs `particles.radius_m` and `domain.size_m`; `poiseuille` "
-        "needs `domain.size_m`; `fluidization` needs `domain.flow_axis = \"z\"` and `flow.direction = \"forward\"` (upward).",
+        "needs `domain.size_m`; `image` needs `image.voxel_size_m` and `image.file` (an existing file; a raw one exactly "
+        "`image.shape` × `image.dtype` bytes; from Python an array instead), and `image.tensor` needs `scene.kind = \"image\"`; `fluidization` needs `domain.flow_axis = \"z\"` and `flow.direction = \"forward\"` (upward).",
     ]
     return "\n".join(rows + notes) + "\n"

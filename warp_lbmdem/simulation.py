@@ -164,9 +164,12 @@ class Simulation:
     scene : a validated Scene (``load_scene``).
     device : Warp device (default: Warp's current device).
     packing : a Packing to use instead of the scene's (tests, resumed runs).
+    image : scene.kind = "image": a numpy array (segmented by image.solid_labels, axes image.axis_order)
+        or a :class:`warp_lbmdem.image.ImageSample` instead of image.file.
+    flow_axis : scene.kind = "image": run along this axis (0, 1, 2) instead of domain.flow_axis (the tensor's runs).
     """
 
-    def __init__(self, scene, device=None, packing=None, log=None, initial_fields=None):
+    def __init__(self, scene, device=None, packing=None, log=None, initial_fields=None, image=None, flow_axis=None):
         self.scene = scene
         self.device = wp.get_device(device)
         self.log = log or (lambda msg: None)
@@ -180,6 +183,8 @@ class Simulation:
         self.graph_replays = 0
         self.graph_captures = 0  # graphs captured (a benchmark checks none is captured while timed)
         self.packing = packing
+        self.image = image
+        self.flow_axis = flow_axis
         self.particles = None
         self.psm = None
         kind = scene.kind
@@ -253,7 +258,15 @@ class Simulation:
         sc = self.scene
         if self.packing is None and sc.kind in ("permeability", "fluidization") and sc.particles.source == "file":
             self._get_packing()  # (numpy only) the plan needs the packing's box
-        plan = plan_memory(sc, packing=self.packing, device=self.device,
+        image_shape = image_porosity = None
+        if sc.kind == "image":  # (numpy only) the lattice is the image's shape
+            img = self._get_image()
+            from .image import planned_orientation
+
+            image_shape = planned_orientation(img.solid.shape, sc, self.flow_axis)
+            image_porosity = img.porosity
+        plan = plan_memory(sc, packing=self.packing, device=self.device, image_shape=image_shape,
+                           image_porosity=image_porosity,
                            levels=[] if sc.kind == "packing" else [sc.domain.cells_per_diameter])
         self.log(plan.summary())
         plan.check()
@@ -261,6 +274,22 @@ class Simulation:
             self.log(f"memory plan: note: {note}")
             warnings.warn(f"memory plan: {note}", RuntimeWarning, stacklevel=3)
         return plan
+
+    def _get_image(self):
+        """The ImageSample of an image scene: the array passed to Simulation, else image.file."""
+        from .image import ImageSample, image_from_array, load_image
+
+        im = self.image
+        if isinstance(im, ImageSample):
+            return im
+        p = self.scene.image
+        if im is None:
+            self.image = load_image(p)
+        else:
+            if p.voxel_size_m is None:
+                raise SceneError("image.voxel_size_m is required when scene.kind = 'image'")
+            self.image = image_from_array(im, p.voxel_size_m, p.solid_labels, p.axis_order)
+        return self.image
 
     def _get_packing(self):
         if self.packing is None:
@@ -658,7 +687,7 @@ class Simulation:
                     "primary": w}
         rho = self.fluid_state.rho_numpy()
         vel = self.fluid_state.velocity_numpy()
-        eps = self.solid_fraction if self.psm is not None else np.zeros_like(rho)
+        eps = self.solid_fraction if getattr(self, "solid_fraction", None) is not None else np.zeros_like(rho)
         fluid_w = 1.0 - eps
         if self.planes is not None:
             z_a, z_b = self.planes
@@ -667,7 +696,15 @@ class Simulation:
                 w = fluid_w[z]
                 return float(np.sum(rho[z] * w) / max(np.sum(w), 1e-30))
 
-            drho = plane_rho(z_a) - plane_rho(z_b)
+            if self.scene.kind == "image":
+                # the slope of a line fitted to the pore pressure of every plane from z_a to z_b: two planes
+                # alone cut a regular structure at phases whose mean pressures differ (± 15 % on a simple
+                # cubic array 3 to 6 cells long); the fit over the span averages them out
+                zs = np.arange(z_a, z_b + 1)
+                slope = np.polyfit(zs.astype(np.float64), [plane_rho(z) for z in zs], 1)[0]
+                drho = -slope * (z_b - z_a)
+            else:
+                drho = plane_rho(z_a) - plane_rho(z_b)
             dp = u.pressure_to_physical(drho / 3.0)
             dl = (z_b - z_a) * u.dx
             flux = (rho * vel[..., 2] * fluid_w)[z_a:z_b + 1]
@@ -690,6 +727,21 @@ class Simulation:
         return {"discharge_velocity_m_s": vd, "pressure_drop_pa": float("nan"), "hydraulic_gradient": i,
                 "k_m_s": k, "mach": ma}
 
+    def superficial_velocity(self):
+        """Mean superficial velocity (m/s) between the measurement planes, as the 3 components of the image's
+        original axes (x, y, z), at the lattice's drive (the tensor's columns)."""
+        z_a, z_b = self.planes
+        rho = self.fluid_state.rho_numpy()
+        vel = self.fluid_state.velocity_numpy()
+        fluid = 1.0 - self.solid_fraction
+        sl = slice(z_a, z_b + 1)
+        rho_m = float(np.mean(rho[sl]))
+        lat = [float(np.mean(rho[sl] * vel[sl][..., c] * fluid[sl])) / rho_m for c in range(3)]
+        out = [0.0, 0.0, 0.0]
+        for c, a in enumerate(self.lattice_axes):
+            out[a] = self.units.velocity_to_physical(lat[c])
+        return out
+
     def run(self, progress=None, max_steps=None, on_check=None):
         """Run to steady state (relative change of V_d per 1000 steps < run.convergence_tol) or max_steps.
 
@@ -703,6 +755,8 @@ class Simulation:
             return self._results(time.perf_counter() - t0, converged=True)
         if sc.kind == "fluidization" and max_steps is None:
             return self._run_fluidization(progress, on_check, t0)
+        if sc.kind == "image" and sc.image.tensor and max_steps is None:
+            return self._run_tensor(progress, on_check, t0)
         rp = sc.run
         max_steps = rp.max_steps if max_steps is None else max_steps
         interval = rp.check_interval
@@ -808,6 +862,55 @@ class Simulation:
             "submerged_weight_n": weight, "bed_height0_m": self.bed_height0}
         return r
 
+    def _run_tensor(self, progress, on_check, t0):
+        """image.tensor: this run (along domain.flow_axis), then one along each other axis on the image
+        turned so that axis is the lattice's z (only this first run writes checkpoints and USD frames).
+        Column j of k_tensor_m_s is the mean superficial velocity (3 components) of the run driven along
+        j over that run's measured hydraulic gradient."""
+        sc = self.scene
+        first = Simulation.run(self, progress=progress, max_steps=sc.run.max_steps, on_check=on_check)
+        k = np.zeros((3, 3))
+        runs = {}
+
+        def column(sim, res):
+            j = sim.lattice_axes[2]
+            u = sim.superficial_velocity()
+            i = res.hydraulic_gradient
+            k[:, j] = np.asarray(u) / i
+            runs["xyz"[j]] = {"k_m_s": res.k_m_s, "steps": res.steps, "converged": res.converged,
+                              "hydraulic_gradient": i, "superficial_velocity_m_s": list(u),
+                              "connected_porosity": sim.image_info["connected_porosity"]}
+
+        column(self, first)
+        converged = first.converged
+        for ax in range(3):
+            if "xyz"[ax] in runs:
+                continue
+            self.log(f"image.tensor: the run along {'xyz'[ax]} ...")
+            sub = Simulation(sc, device=self.device, log=self.log, image=self._get_image(), flow_axis=ax)
+            res = Simulation.run(sub, max_steps=sc.run.max_steps)
+            column(sub, res)
+            converged &= res.converged
+        r = self._results(time.perf_counter() - t0, converged=converged)
+        nu = self.units.nu
+        K = k * nu / G
+        sym = 0.5 * (K + K.T)
+        vals, vecs = np.linalg.eigh(sym)
+        asym = {f"{'xyz'[a]}{'xyz'[b]}": float(abs(K[a, b] - K[b, a]) / K[a, a]) if K[a, a] > 0 else float("nan")
+                for a, b in ((0, 1), (0, 2), (1, 2))}
+        r.extra["k_tensor_m_s"] = k.tolist()
+        r.extra["tensor"] = {
+            "k_tensor_m_s": k.tolist(), "K_tensor_m2": K.tolist(),
+            "symmetry_error": asym,  # |K_ab − K_ba| / K_aa
+            "principal_K_m2": vals.tolist(), "principal_k_m_s": (vals * G / nu).tolist(),
+            "principal_directions": vecs.T.tolist(),  # row i: the direction of principal_K_m2[i]
+            "anisotropy_ratio": float(vals[-1] / vals[0]) if vals[0] > 0 else float("inf"),
+            "runs": runs,
+            "note": "column j from the run driven along j; principal values and directions of the symmetrised "
+                    "tensor (numpy eigh, ascending); only the run along domain.flow_axis is checkpointed",
+        }
+        return r
+
     def _averaged(self):
         """Moving grains in a permeability scene: k is the mean of the last run.average_checks checks."""
         return getattr(self, "moving", False) and self.scene.kind == "permeability"
@@ -872,6 +975,10 @@ class Simulation:
                 r.extra["link_rules"] = self.fluid_solver.link_rules
         if sc.kind == "settling_sphere":
             r.extra.update(self.settling_summary())
+        if sc.kind == "image":
+            r.extra["image"] = dict(self.image_info)
+            r.extra["connected_porosity"] = self.image_info["connected_porosity"]
+            r.extra["superficial_velocity_m_s"] = self.superficial_velocity()
         if sc.kind in ("permeability", "fluidization") and math.isfinite(self.porosity):
             r.carman_kozeny_k_m_s = carman_kozeny_k(self.d50, self.porosity, nu=sc.fluid.kinematic_viscosity_m2_s)
         r.counters = self.counters()

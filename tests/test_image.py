@@ -1,0 +1,277 @@
+"""Permeability of a segmented 3-D image (issue 45): scene.kind = "image", warp_lbmdem.image.
+
+Tiny images (≤ 22 x 22 x 44 voxels), CPU, seconds each.
+"""
+
+import json
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+from warp_lbmdem.cli import main
+from warp_lbmdem.errors import SceneError
+from warp_lbmdem.image import flood_fill, image_from_array, percolating_pores
+from warp_lbmdem.scene import load_scene, scene_from_dict
+
+G = 9.81
+NU = 1e-6
+
+
+def image_scene(voxel, **sections):
+    data = {"scene": {"kind": "image"}, "image": {"voxel_size_m": voxel}, "fluid": {"tau": 1.0},
+            "domain": {"buffer_cells": 2, "lateral": "periodic"},
+            "run": {"max_steps": 30000, "min_steps": 1000, "convergence_tol": 1e-5, "check_interval": 200}}
+    for sec, body in sections.items():
+        data.setdefault(sec, {}).update(body)
+    return scene_from_dict(data)
+
+
+def run_image(scene, img):
+    from warp_lbmdem.simulation import Simulation
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = Simulation(scene, device="cpu", image=img)
+        return sim, sim.run()
+
+
+def sc_array_image(d, L, reps):
+    """A simple cubic array: a voxelised sphere of d voxels in a cube of L, repeated reps times along z."""
+    c = np.arange(L) + 0.5 - L / 2
+    z, y, x = np.meshgrid(c, c, c, indexing="ij")
+    ball = x * x + y * y + z * z < (d / 2) ** 2
+    return np.tile(ball, (reps, 1, 1)).astype(np.uint8), ball
+
+
+def zick_homsy_K(phi):
+    from warp_lbmdem.validation.cases_coupling import zick_homsy_table
+
+    tab = zick_homsy_table()
+    ph = sorted(tab)
+    return float(np.interp(phi, ph, [tab[p] for p in ph]))
+
+
+# ----------------------------------------------------------------------------- the flood fill
+def test_flood_fill_and_percolation():
+    pore = np.ones((6, 4, 4), dtype=bool)
+    pore[3] = False  # a solid layer across the flow
+    seed = np.zeros_like(pore)
+    seed[0] = True
+    reach = flood_fill(pore, seed)
+    assert reach[:3].all() and not reach[3:].any()
+    with pytest.raises(SceneError, match="does not percolate"):
+        percolating_pores(~pore)
+    pore[3, 0, 0] = True  # one hole: percolates; a closed pocket is not connected
+    solid = ~pore
+    solid[1, 2, 2] = False  # (a pore voxel joined to the rest: connected)
+    conn, n = percolating_pores(solid)
+    assert conn[3, 0, 0] and n == pytest.approx(pore.sum() / pore.size)
+    # periodic lateral wrap-around joins a path that leaves through x = 0 and comes back at x = 3
+    solid = np.ones((3, 1, 4), dtype=bool)
+    solid[0, 0, 0] = solid[1, 0, 0] = solid[1, 0, 3] = solid[2, 0, 3] = False
+    with pytest.raises(SceneError):
+        percolating_pores(solid, periodic_lateral=False)
+    assert percolating_pores(solid, periodic_lateral=True)[1] == pytest.approx(4 / 12)
+
+
+# ----------------------------------------------------------------------------- the simple cubic array
+@pytest.mark.parametrize("d, L, reps, tol", [(8, 11, 2, 0.15), (16, 22, 2, 0.06)])
+def test_sc_array_image_against_zick_homsy(d, L, reps, tol):
+    """A voxelised sphere array (two cubes along z), pressure-driven along z: porosity exact from the
+    voxels, K within `tol` of Zick & Homsy at the nominal solid fraction φ = π d³/(6 L³) = 0.2014
+    (measured: 8 voxels/d +9.3 %, 16 voxels/d −3.0 %; the staircase sphere's error)."""
+    img, ball = sc_array_image(d, L, reps)
+    vox = 1e-4 / d
+    sim, r = run_image(image_scene(vox), img)
+    assert r.converged
+    assert r.porosity == 1.0 - ball.sum() / ball.size  # exact: voxels
+    assert r.extra["connected_porosity"] == pytest.approx(r.porosity)
+    phi = 4.0 / 3.0 * math.pi * (d / 2) ** 3 / L**3
+    K_ref = (L * vox) ** 3 / (6.0 * math.pi * (d / 2 * vox) * zick_homsy_K(phi))
+    assert math.isfinite(r.K_m2) and r.K_m2 > 0
+    assert r.K_m2 == pytest.approx(K_ref, rel=tol)
+    assert r.k_m_s == pytest.approx(r.K_m2 * G / NU)
+    u = r.extra["superficial_velocity_m_s"]
+    assert abs(u[0]) < 1e-3 * u[2] and abs(u[1]) < 1e-3 * u[2]
+
+
+def test_sc_array_image_against_the_periodic_body_force_flow():
+    """The image route's measurement (pressure faces, buffers, the plane pressures' fitted slope) against
+    the same voxel sphere in a fully periodic cube driven by a body force (no faces, no planes: the
+    staircase array's own K): within 6 % (measured −4.6 % for 2 cubes, −1.8 % for 6)."""
+    from warp_lbmdem.lbm import FluidModel, FluidSolver
+
+    d, L = 8, 11
+    img, ball = sc_array_image(d, L, 2)
+    vox = 1e-4 / d
+    _, r = run_image(image_scene(vox), img)
+    g = 1e-6
+    m = FluidModel(shape=(L, L, L), tau=1.0, periodic=(True, True, True), body_force=(0.0, 0.0, g), solid=ball,
+                   device="cpu")
+    solver, a, b = FluidSolver(m), m.state(), m.state()
+    prev = 0.0
+    for _ in range(40):
+        for k in range(200):
+            solver.step(a, b, macro=(k == 199))
+            a, b = b, a
+        rho, u = a.rho_numpy(), a.velocity_numpy()[..., 2]
+        U = float(np.mean(rho * u * ~ball)) / float(np.mean(rho))
+        if abs(U - prev) < 1e-6 * abs(U):
+            break
+        prev = U
+    K_periodic = U * (1.0 / 6.0) / g * vox**2  # ν = (τ − ½)/3 = 1/6 at τ = 1
+    assert r.K_m2 == pytest.approx(K_periodic, rel=0.06)
+
+
+# ----------------------------------------------------------------------------- a slot between plates
+@pytest.mark.parametrize("axis", ["z", "x"])
+def test_slot_image_against_poiseuille(axis):
+    """Two solid plates (one voxel thick) normal to y, periodic in the third axis: K = h²/12 · h/H
+    (superficial over the whole section), h = H − 2 (half-way walls); the flow along x runs on the
+    turned image."""
+    H, n_flow, n_other = 10, 16, 4
+    img = np.zeros((n_flow if axis == "z" else n_other, H, n_flow if axis == "x" else n_other), dtype=np.uint8)
+    img[:, 0, :] = 1
+    img[:, -1, :] = 1
+    vox = 1e-5
+    sim, r = run_image(image_scene(vox, domain={"flow_axis": axis}), img)
+    h = H - 2
+    K = (h * vox) ** 2 / 12.0 * h / H
+    assert r.K_m2 == pytest.approx(K, rel=0.01)
+    assert r.extra["image"]["flow_axis"] == axis
+
+
+# ----------------------------------------------------------------------------- the tensor
+def test_layered_image_tensor():
+    """Layers normal to z of two simple cubic arrays (sphere of 4 and of 7 voxels in cubes of 8, 16 voxels
+    each): the tensor is diagonal and symmetric, k_xx = k_yy (the layers' symmetry), the smallest principal
+    value along z, and the diagonal lies between the harmonic and arithmetic means of the layers' own k
+    (k_zz is 0.94 × the harmonic mean, measured: the layers' interfaces add resistance; 10 % allowed)."""
+    def cube(d, L=8):
+        c = np.arange(L) + 0.5 - L / 2
+        z, y, x = np.meshgrid(c, c, c, indexing="ij")
+        return x * x + y * y + z * z < (d / 2) ** 2
+
+    a, b = np.tile(cube(4), (2, 2, 2)), np.tile(cube(7), (2, 2, 2))
+    k_a = run_image(image_scene(1e-5), np.tile(a, (2, 1, 1)).astype(np.uint8))[1].k_m_s
+    k_b = run_image(image_scene(1e-5), np.tile(b, (2, 1, 1)).astype(np.uint8))[1].k_m_s
+    harmonic, arithmetic = 2.0 / (1.0 / k_a + 1.0 / k_b), 0.5 * (k_a + k_b)
+    _, r = run_image(image_scene(1e-5, image={"tensor": True}), np.concatenate([a, b]).astype(np.uint8))
+    k = np.asarray(r.extra["k_tensor_m_s"])
+    t = r.extra["tensor"]
+    assert k.shape == (3, 3)
+    diag = np.diag(k)
+    assert np.all(np.abs(k - np.diag(diag)) < 1e-4 * diag.max())
+    assert max(t["symmetry_error"].values()) < 1e-3
+    assert diag[0] == pytest.approx(diag[1], rel=1e-3)
+    assert np.all(diag >= 0.9 * harmonic) and np.all(diag <= arithmetic)
+    assert diag[2] < diag[0]
+    assert abs(t["principal_directions"][0][2]) == pytest.approx(1.0, abs=1e-3)  # the smallest: along z
+    assert t["anisotropy_ratio"] == pytest.approx(diag[0] / diag[2], rel=1e-3)
+    assert r.k_m_s == pytest.approx(diag[2])  # the run along domain.flow_axis = z is the result's k
+    assert set(t["runs"]) == {"x", "y", "z"}
+
+
+# ----------------------------------------------------------------------------- refusals (exit 2)
+def test_non_percolating_image_is_refused(tmp_path):
+    img = np.zeros((12, 6, 6), dtype=np.uint8)
+    img[6] = 1
+    np.save(tmp_path / "closed.npy", img)
+    scene = tmp_path / "s.toml"
+    scene.write_text('[scene]\nkind = "image"\n[image]\nfile = "closed.npy"\nvoxel_size_m = 1e-5\n')
+    with pytest.raises(SceneError, match="does not percolate"):
+        run_image(load_scene(scene), None)
+    assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    # along x it percolates
+    assert percolating_pores(image_from_array(img, 1e-5).oriented(0))[1] > 0
+
+
+def test_raw_file_of_the_wrong_size_names_image_shape(tmp_path, capsys):
+    np.zeros((4, 5, 6), dtype=np.uint16).tofile(tmp_path / "img.raw")
+    scene = tmp_path / "s.toml"
+    scene.write_text('[scene]\nkind = "image"\n[image]\nfile = "img.raw"\nshape = [4, 5, 7]\ndtype = "uint16"\n'
+                     'voxel_size_m = 1e-5\n')
+    with pytest.raises(SceneError, match="image.shape"):
+        load_scene(scene)
+    assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "image.shape = [4, 5, 7]" in capsys.readouterr().err
+    assert load_scene(scene, ["image.shape=[4, 5, 6]"]).image.shape == (4, 5, 6)  # the right size loads
+
+
+def test_image_validation_messages(tmp_path):
+    with pytest.raises(SceneError, match="image.file.*no such file"):
+        image_scene(1e-5, image={"file": str(tmp_path / "missing.npy")})
+    with pytest.raises(SceneError, match="image.voxel_size_m is required"):
+        scene_from_dict({"scene": {"kind": "image"}})
+    with pytest.raises(SceneError, match="image.voxel_size_m must be > 0"):
+        image_scene(-1.0)
+    with pytest.raises(SceneError, match="image.tensor"):
+        load_scene("default", ["image.tensor=true"])
+    np.save(tmp_path / "flat.npy", np.zeros((4, 4), dtype=np.uint8))
+    sc = image_scene(1e-5, image={"file": str(tmp_path / "flat.npy")})
+    with pytest.raises(SceneError, match="3-D"):
+        run_image(sc, None)
+    with pytest.raises(SceneError, match="no pore voxel"):
+        run_image(image_scene(1e-5), np.ones((6, 4, 4), dtype=np.uint8))
+
+
+# ----------------------------------------------------------------------------- the command line
+def test_lbmdem_run_on_an_image_scene_file(tmp_path):
+    img = np.zeros((8, 6, 6), dtype=np.uint8)
+    img[:, 2:4, 2:4] = 1  # a square rod along z (labels 1 and 2 solid)
+    img[0, 0, 0] = 2
+    np.savez(tmp_path / "img.npz", image=img)
+    scene = tmp_path / "rod.toml"
+    scene.write_text('[scene]\nkind = "image"\n[image]\nfile = "img.npz"\nvoxel_size_m = 1e-5\nsolid_labels = [1, 2]\n'
+                     '[domain]\nbuffer_cells = 1\n[run]\nmax_steps = 400\nmin_steps = 200\noutput_frames = 1\n')
+    out = tmp_path / "out"
+    assert main(["run", str(scene), "--out", str(out), "--quiet"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["kind"] == "image" and res["k_m_s"] > 0
+    assert "k_tensor_m_s" not in res["extra"]
+    assert main(["run", str(scene), "--out", str(tmp_path / "t"), "--quiet", "--set", "image.tensor=true"]) == 0
+    res = json.loads((tmp_path / "t" / "results.json").read_text())
+    assert np.asarray(res["extra"]["k_tensor_m_s"]).shape == (3, 3)
+    assert res["porosity"] == pytest.approx(1.0 - (img > 0).mean())
+    assert res["extra"]["image"]["shape_zyx"] == [8, 6, 6]
+
+
+def test_packaged_image_sample_scene_plans():
+    from warp_lbmdem.memory_plan import plan_memory
+
+    sc = load_scene("image_sample")
+    plan = plan_memory(sc, device_info=(24 * 2**30, "cpu", False))
+    plan.check()
+    assert plan.levels[0].shape == (32, 32, 40 + 2 * sc.domain.buffer_cells)
+    xs = load_scene("image_sample", ["domain.flow_axis='x'"])
+    assert plan_memory(xs, device_info=(24 * 2**30, "cpu", False)).levels[0].shape == (32, 40, 32 + 2 * 3)
+
+
+@pytest.mark.parametrize("sets", [(), ("fluid.storage='fluid'",), ("domain.flow_axis='y'", "fluid.precision='fp64'")])
+def test_image_memory_plan_matches_allocation(sets):
+    from test_memory_plan import warp_bytes
+
+    from warp_lbmdem.simulation import Simulation
+
+    sc = load_scene("image_sample", list(sets))
+    sim = Simulation(sc, device="cpu")
+    lv = sim.memory_plan.levels[0]
+    assert lv.shape == sim.shape
+    assert lv.device_bytes == pytest.approx(warp_bytes(sim), rel=0.3), lv.parts
+
+
+def test_duct_image_with_lateral_walls_against_the_series():
+    """domain.lateral = "walls": a rectangular duct, b = 8 voxels between the lattice's x walls (half-way
+    outside the image) and a = 16 between two solid plates of the image (y), against the series solution
+    K = b²/12 (1 − 192 b/(π⁵ a) Σ_odd tanh(nπa/2b)/n⁵), superficial over the image's section."""
+    b, a, n_flow = 8, 16, 12
+    img = np.zeros((n_flow, a + 2, b), dtype=np.uint8)
+    img[:, 0, :] = 1
+    img[:, -1, :] = 1
+    vox = 1e-5
+    _, r = run_image(image_scene(vox, domain={"lateral": "walls"}), img)
+    series = sum(math.tanh(n * math.pi * a / (2 * b)) / n**5 for n in range(1, 40, 2))
+    K = b**2 / 12.0 * (1.0 - 192.0 * b / (math.pi**5 * a) * series) * a / (a + 2) * vox**2
+    assert r.K_m2 == pytest.approx(K, rel=0.02)

@@ -1,0 +1,294 @@
+"""Segmented 3-D images as the solid of a permeability run (scene.kind = "image").
+
+A segmented image (a micro-CT scan, a synthetic sample) is read from a file (``.npy``, ``.npz``,
+headerless ``raw``, ``.tif`` if :mod:`tifffile` is installed) or taken as a numpy array, segmented
+into solid and pore by ``image.solid_labels`` and held as an :class:`ImageSample`: a boolean solid
+array in (z, y, x) order (``image.axis_order`` says how the file's axes map to x, y, z).
+
+The lattice has one cell per voxel (Δx = ``image.voxel_size_m``). The fluid model drives the flow
+along the lattice's z axis (pressure faces on z, as a packed bed), so a flow along x or y is run
+on the image turned so that the flow axis becomes z (:meth:`ImageSample.oriented`, a cyclic
+permutation of the axes: right-handed, velocity components map back with :func:`lattice_axes`).
+
+Only the pore space that percolates along the flow axis carries flow: the pore voxels connected
+(6-neighbour, lateral wrap-around when the lateral boundaries are periodic) to both the inlet and
+the outlet face, found by a flood fill (numpy, no scipy). The other pore voxels (isolated pores
+and dead-end clusters that reach one face only) are made solid on the lattice; an image without a
+percolating path is refused with a :class:`~warp_lbmdem.errors.SceneError`.
+
+This module is numpy only (no warp).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import SceneError
+
+__all__ = ["ImageSample", "load_image", "oriented_shape", "planned_orientation", "image_from_array", "lattice_axes", "flood_fill", "percolating_pores",
+           "read_image_array", "image_file_shape", "tifffile_available"]
+
+# flow axis (0 x, 1 y, 2 z) -> the original axes that the lattice's x, y, z are (a cyclic permutation)
+_LATTICE_AXES = {0: (1, 2, 0), 1: (2, 0, 1), 2: (0, 1, 2)}
+
+
+def lattice_axes(flow_axis: int) -> tuple[int, int, int]:
+    """The original axes (0 x, 1 y, 2 z) that the lattice's x, y and z axes are when the flow runs
+    along ``flow_axis`` (which becomes the lattice's z): a cyclic permutation, so the turned sample
+    keeps its handedness. A lattice velocity component c is the original component lattice_axes[c]."""
+    return _LATTICE_AXES[int(flow_axis)]
+
+
+def oriented_shape(shape_zyx, flow_axis: int) -> tuple[int, int, int]:
+    """(nz', ny', nx') of an image of ``shape_zyx`` turned so that ``flow_axis`` is the lattice's z."""
+    xyz = tuple(shape_zyx)[::-1]
+    lat = [xyz[a] for a in lattice_axes(flow_axis)]
+    return lat[2], lat[1], lat[0]
+
+
+def planned_orientation(shape_zyx, scene, flow_axis=None) -> tuple[int, int, int]:
+    """The image's lattice orientation a memory plan sizes: along domain.flow_axis (or ``flow_axis``), or,
+    with image.tensor, the largest of the three runs' lattices (the buffers lie along the flow)."""
+    if flow_axis is not None or not scene.image.tensor:
+        return oriented_shape(shape_zyx, scene.domain.flow_axis_index if flow_axis is None else flow_axis)
+    buf = 2 * scene.domain.buffer_cells
+    shapes = [oriented_shape(shape_zyx, a) for a in range(3)]
+    return max(shapes, key=lambda s: (s[0] + buf) * s[1] * s[2])
+
+
+def tifffile_available() -> bool:
+    try:
+        import tifffile  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _to_zyx(arr: np.ndarray, axis_order: str) -> np.ndarray:
+    """An array whose axes are named by ``axis_order`` (e.g. "xyz": arr[x, y, z]) as arr[z, y, x]."""
+    return np.transpose(arr, [axis_order.index(c) for c in "zyx"])
+
+
+def read_image_array(path, fmt="auto", shape=None, dtype="uint8", byte_order="little", npz_key=None, mmap=False):
+    """The raw array of an image file, in the file's axis order (not segmented).
+
+    fmt : "auto" (from the extension), "npy", "npz", "raw", "tiff". ``shape``/``dtype``/``byte_order``
+    describe a raw file (C order: the last axis varies fastest). Errors are SceneErrors naming the file."""
+    p = Path(path)
+    fmt = resolve_format(p, fmt)
+    if not p.is_file():
+        raise SceneError(f"image.file: cannot read image file '{path}': no such file")
+    try:
+        if fmt == "npy":
+            arr = np.load(p, mmap_mode="r" if mmap else None, allow_pickle=False)
+            if not isinstance(arr, np.ndarray):
+                arr.close()
+                raise SceneError(f"image.file '{path}' is not a .npy array (an .npz archive?): set image.format")
+            return arr
+        if fmt == "npz":
+            z = np.load(p, allow_pickle=False)
+            if isinstance(z, np.ndarray):
+                raise SceneError(f"image.file '{path}' is a .npy array, not an .npz archive: set image.format")
+            with z:
+                keys = list(z.files)
+                if npz_key is None:
+                    if len(keys) != 1:
+                        raise SceneError(f"image.file '{path}' holds the arrays {keys}: name the image's one with "
+                                         f"image.npz_key")
+                    npz_key = keys[0]
+                if npz_key not in keys:
+                    raise SceneError(f"image.npz_key = {npz_key!r} is not in image.file '{path}' (arrays: {keys})")
+                return z[npz_key]
+        if fmt == "raw":
+            dt = raw_dtype(dtype, byte_order)
+            if shape is None or len(shape) != 3:
+                raise SceneError(f"image.shape must be the raw file's 3 axis lengths, got {shape!r}")
+            need = int(np.prod(shape)) * dt.itemsize
+            have = os.path.getsize(p)
+            if have != need:
+                raise SceneError(f"image.shape = {list(shape)} with image.dtype = {dtype!r} needs {need:,} bytes, "
+                                 f"but the raw image.file '{path}' has {have:,}")
+            if mmap:
+                return np.memmap(p, dtype=dt, mode="r", shape=tuple(shape))
+            return np.fromfile(p, dtype=dt).reshape(tuple(shape))
+        if fmt == "tiff":
+            if not tifffile_available():
+                raise SceneError("image.format = 'tiff' needs the tifffile package (pip install tifffile); "
+                                 "or save the image as .npy")
+            import tifffile
+
+            return np.asarray(tifffile.imread(p))
+    except SceneError:
+        raise
+    except (OSError, ValueError, EOFError, TypeError) as e:
+        raise SceneError(f"image.file: cannot read image file '{path}' as {fmt}: {e}") from e
+    raise SceneError(f"image.format must be one of 'npy', 'npz', 'raw', 'tiff', got {fmt!r}")
+
+
+_EXT = {".npy": "npy", ".npz": "npz", ".raw": "raw", ".bin": "raw", ".tif": "tiff", ".tiff": "tiff"}
+
+
+def resolve_format(path, fmt="auto") -> str:
+    if fmt != "auto":
+        return fmt
+    ext = Path(path).suffix.lower()
+    if ext not in _EXT:
+        raise SceneError(f"image.format: cannot tell the format of image.file '{path}' from its extension "
+                         f"({ext or 'none'}): set image.format to 'npy', 'npz', 'raw' or 'tiff'")
+    return _EXT[ext]
+
+
+def raw_dtype(dtype, byte_order):
+    dt = np.dtype(dtype)
+    return dt.newbyteorder("<" if byte_order == "little" else ">") if dt.itemsize > 1 else dt
+
+
+def image_file_shape(params) -> tuple[int, int, int]:
+    """(nz, ny, nx) of the image a scene's [image] section names, reading as little as possible (the
+    memory plan sizes the lattice from it before anything is built)."""
+    arr = read_image_array(params.file, params.format, params.shape, params.dtype, params.byte_order,
+                           params.npz_key, mmap=True)
+    _check_3d(arr, params.file)
+    order = params.axis_order
+    return tuple(int(arr.shape[order.index(c)]) for c in "zyx")
+
+
+def _check_3d(arr, where):
+    if arr.ndim != 3:
+        raise SceneError(f"image.file '{where}' holds an array of shape {tuple(arr.shape)}: a segmented 3-D image "
+                         f"(3 axes) is needed")
+    if min(arr.shape) < 1:
+        raise SceneError(f"image.file '{where}' holds an empty array of shape {tuple(arr.shape)}")
+
+
+@dataclass
+class ImageSample:
+    """A segmented image: ``solid`` bool (nz, ny, nx) (original frame), voxels of ``voxel_size_m``."""
+
+    solid: np.ndarray
+    voxel_size_m: float
+    source: str = "<array>"
+    solid_labels: tuple = (1,)
+    info: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.solid = np.ascontiguousarray(np.asarray(self.solid, dtype=bool))
+        _check_3d(self.solid, self.source)
+        if not (math.isfinite(self.voxel_size_m) and self.voxel_size_m > 0):
+            raise SceneError(f"image.voxel_size_m must be > 0, got {self.voxel_size_m!r}")
+        if self.solid.all():
+            raise SceneError(f"image '{self.source}' has no pore voxel (every voxel has a label in "
+                             f"image.solid_labels = {list(self.solid_labels)}): nothing can flow")
+
+    @property
+    def shape_xyz(self) -> tuple[int, int, int]:
+        nz, ny, nx = self.solid.shape
+        return nx, ny, nz
+
+    @property
+    def porosity(self) -> float:
+        """Pore voxels / all voxels."""
+        return 1.0 - float(np.count_nonzero(self.solid)) / self.solid.size
+
+    def oriented(self, flow_axis: int) -> np.ndarray:
+        """The solid, (nz', ny', nx'), turned so that ``flow_axis`` is the lattice's z (lattice_axes)."""
+        xyz = np.transpose(self.solid, (2, 1, 0))
+        lat = np.transpose(xyz, lattice_axes(flow_axis))
+        return np.ascontiguousarray(np.transpose(lat, (2, 1, 0)))
+
+    def equivalent_diameter_m(self) -> float:
+        """6 V_s / S: the grain diameter of spheres with the sample's solid volume and surface; the surface
+        is the voxel faces between solid and pore times 2/3 (the mean area of a surface's projection
+        onto the faces of a voxel grid, Cauchy–Crofton). nan without solid."""
+        s = self.solid
+        faces = 0
+        for a in range(3):
+            faces += int(np.count_nonzero(np.diff(s.astype(np.int8), axis=a)))
+        vs = float(np.count_nonzero(s))
+        if faces == 0 or vs == 0:
+            return float("nan")
+        return 6.0 * vs / (faces * 2.0 / 3.0) * self.voxel_size_m
+
+
+def image_from_array(arr, voxel_size_m, solid_labels=(1,), axis_order="zyx", source="<array>") -> ImageSample:
+    """A segmented ImageSample from a numpy array: voxels whose value is in ``solid_labels`` are solid
+    (a bool array: True solid), axes named by ``axis_order`` ("zyx": arr[z, y, x])."""
+    arr = np.asarray(arr)
+    _check_3d(arr, source)
+    if arr.dtype == bool:
+        solid = arr if 1 in solid_labels else ~arr
+    else:
+        solid = np.isin(arr, np.asarray(solid_labels))
+    return ImageSample(_to_zyx(solid, axis_order), float(voxel_size_m), source=source,
+                       solid_labels=tuple(solid_labels), info={"file_shape": list(arr.shape)})
+
+
+def load_image(params) -> ImageSample:
+    """The ImageSample a scene's [image] section names (``scene.image``)."""
+    if params.file is None:
+        raise SceneError("image.file is required when scene.kind = 'image' (from Python, pass the array as "
+                         "Simulation(scene, image=array))")
+    if params.voxel_size_m is None:
+        raise SceneError("image.voxel_size_m is required when scene.kind = 'image' (the lattice has one cell a voxel)")
+    arr = read_image_array(params.file, params.format, params.shape, params.dtype, params.byte_order,
+                           params.npz_key)
+    return image_from_array(arr, params.voxel_size_m, params.solid_labels, params.axis_order,
+                            source=str(params.file))
+
+
+def _grow(reach, pore, periodic_lateral):
+    """One 6-neighbour dilation of ``reach`` inside ``pore`` (axis 0 is the flow axis, never wrapped)."""
+    g = reach.copy()
+    g[1:] |= reach[:-1]
+    g[:-1] |= reach[1:]
+    for a in (1, 2):
+        if periodic_lateral:
+            g |= np.roll(reach, 1, axis=a)
+            g |= np.roll(reach, -1, axis=a)
+        else:
+            lo = [slice(None)] * 3
+            hi = [slice(None)] * 3
+            lo[a], hi[a] = slice(1, None), slice(None, -1)
+            g[tuple(lo)] |= reach[tuple(hi)]
+            g[tuple(hi)] |= reach[tuple(lo)]
+    g &= pore
+    return g
+
+
+def flood_fill(pore, seed, periodic_lateral=False):
+    """The voxels of ``pore`` 6-connected to ``seed`` (bool arrays (nz, ny, nx); axis 0 not periodic,
+    axes 1 and 2 wrap around when ``periodic_lateral``): iterative dilation, numpy only."""
+    pore = np.asarray(pore, dtype=bool)
+    reach = np.asarray(seed, dtype=bool) & pore
+    count = int(np.count_nonzero(reach))
+    while True:
+        for _ in range(4):  # a few dilations between the (costlier) counts
+            reach = _grow(reach, pore, periodic_lateral)
+        new = int(np.count_nonzero(reach))
+        if new == count:
+            return reach
+        count = new
+
+
+def percolating_pores(solid_zyx, periodic_lateral=False, where="image"):
+    """(connected, connected_porosity): the pore voxels connected to both the inlet (z = 0) and the
+    outlet (last z) face of a solid (nz, ny, nx) whose flow runs along z. SceneError if none is."""
+    pore = ~np.asarray(solid_zyx, dtype=bool)
+    seed_in = np.zeros_like(pore)
+    seed_in[0] = True
+    from_in = flood_fill(pore, seed_in, periodic_lateral)
+    if not from_in[-1].any():
+        reached = int(np.max(np.nonzero(from_in.any(axis=(1, 2)))[0])) + 1 if from_in.any() else 0
+        raise SceneError(f"{where} does not percolate along the flow axis: no pore path joins the inlet face to the "
+                         f"outlet face (the pore space connected to the inlet reaches {reached} of "
+                         f"{pore.shape[0]} voxel layers); k would be 0: choose another domain.flow_axis, another "
+                         f"image.solid_labels or another sample")
+    seed_out = np.zeros_like(pore)
+    seed_out[-1] = True
+    connected = from_in & flood_fill(from_in, seed_out, periodic_lateral)
+    return connected, float(np.count_nonzero(connected)) / pore.size
