@@ -101,4 +101,7 @@ def add_subcommands(sub):
 
     _add_tradeoff(sub)  # lbmdem tradeoff (warp_lbmdem/studies/tradeoff.py)
     _add_stability(sub)  # lbmdem stability (warp_lbmdem/studies/stability.py)
+    from .studies.rev import add_parser as _add_rev
+
+    _add_rev(sub)  # lbmdem rev (warp_lbmdem/studies/rev.py)
     return sub

@@ -42,6 +42,7 @@ __all__ = [
     "plot_velocity_slice",
     "plot_convergence",
     "plot_fluidization",
+    "plot_rev",
     "plot_pareto",
     "plot_heatmap",
     "save_checkpoint",
@@ -742,6 +743,56 @@ def plot_resolution_ladder(path, cells, k, k_ext, band, p, *, title: str = "reso
     ax.set_ylabel("k (m/s)")
     ax.grid(True, alpha=0.3)
     ax.legend()
+    if title:
+        ax.set_title(title)
+    return _save_png(fig, path, dpi)
+
+
+def plot_rev(path, edges_m, k_values, k_mean, k_std, *, tolerance: float = 0.05,
+             settling_edge: float | None = None, title: str = "representative volume", length_unit: str = "mm",
+             dpi: int = 150) -> Path:
+    """k against the sub-volume edge (a representative-volume study): every sub-volume's k (dots), each
+    size's mean with its standard deviation as error bars, the ± ``tolerance`` band around the largest
+    size's mean and the settling edge (a vertical line) if there is one; a log k axis where k spans more
+    than a decade. ``k_values`` is a list (one a
+    size) of lists of k (None: the sub-volume does not percolate, left out); means/stds None: none."""
+    u = 1.0 / _LENGTH_UNITS[length_unit]
+    e = np.asarray(edges_m, dtype=float) * u
+    mean = np.array([np.nan if m is None else m for m in k_mean], dtype=float)
+    std = np.array([0.0 if s is None else s for s in k_std], dtype=float)
+    fig = _figure()
+    ax = fig.add_subplot()
+    xs, ys = [], []
+    for ei, ks in zip(e, k_values):
+        for k in ks:
+            if k is not None and np.isfinite(k):
+                xs.append(ei)
+                ys.append(k)
+    if xs:
+        ax.plot(xs, ys, ".", color="C0", alpha=0.4, label="sub-volumes")
+    ok = np.isfinite(mean)
+    pos = np.asarray(ys + list(mean[ok]), dtype=float)
+    logy = pos.size > 1 and np.all(pos > 0) and pos.max() > 10 * pos.min()  # k over a decade: log axis
+    low = np.minimum(std, 0.9 * mean) if logy else std  # a log axis cannot show a bar through 0
+    ax.errorbar(e[ok], mean[ok], yerr=[low[ok], std[ok]], fmt="o-", color="C0", capsize=4, label="mean ± std")
+    if ok.any() and np.isfinite(mean[-1]):
+        ref = mean[-1]
+        ax.axhspan(ref * (1 - tolerance), ref * (1 + tolerance), color="C2", alpha=0.15,
+                   label=f"largest size ± {100 * tolerance:g} %")
+        ax.axhline(ref, color="C2", linestyle="--", linewidth=0.8)
+    if settling_edge is not None:
+        ax.axvline(settling_edge * u, color="C3", linestyle=":", label=f"settles at {settling_edge * u:.4g} {length_unit}")
+    for ei, ks in zip(e, k_values):
+        n_ok = sum(k is not None and np.isfinite(k) for k in ks)
+        lbl = f"{len(ks)}" if n_ok == len(ks) else f"{n_ok}/{len(ks)}"
+        ax.annotate(f"n={lbl}", (ei, 0), xycoords=("data", "axes fraction"), textcoords="offset points",
+                    xytext=(0, 4), ha="center", fontsize=7)
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel(f"sub-volume edge ({length_unit})")
+    ax.set_ylabel("k (m/s)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize="small")
     if title:
         ax.set_title(title)
     return _save_png(fig, path, dpi)
