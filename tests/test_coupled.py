@@ -157,3 +157,22 @@ def test_light_grain_needs_virtual_mass():
     jitter = np.max(np.abs(np.diff(w[10:], 2))) / abs(w[-1])
     assert jitter < 0.1, jitter
     assert -w[-1] > 2.0 * -w[19]  # still accelerating downwards
+
+
+@pytest.mark.filterwarnings("ignore:Mach number")
+def test_settling_run_starts_at_release_position_and_stops_below_stop_height():
+    """Issue 46: particles.release_position_m is where the sphere starts; run.stop_height_m, not the
+    convergence test (the speed plateaus mid-fall), ends a settling run (tiny box, 4 cells/d)."""
+    ov = ["domain.size_m=[0.06,0.06,0.09]", "domain.cells_per_diameter=4", "fluid.tau=0.53", "run.max_steps=600",
+          "run.check_interval=20", "run.output_frames=0", "run.min_steps=0", "run.convergence_tol=1e300",
+          "particles.release_position_m=[0.027,0.03,0.06]", "run.stop_height_m=0.045"]
+    sim = Simulation(load_scene("settling_sphere", overrides=ov))
+    res = sim.run()
+    h = sim.history["height_m"]
+    assert res.extra["release_position_m"] == [0.027, 0.03, 0.06]
+    assert 0.059 < h[0] < 0.06  # the first check, 20 steps after the release at z = 0.06
+    # a huge convergence_tol would have stopped any other kind at the first check
+    assert res.steps < 600 and res.extra["stop"] == "stop_height" and res.converged
+    assert h[-1] < 0.045 <= h[-2]
+    x = sim.dem_state.position.numpy()[0]
+    assert x[0] == pytest.approx(0.027, abs=1e-3) and x[1] == pytest.approx(0.03, abs=1e-3)

@@ -348,3 +348,58 @@ def test_virtual_mass_update():
     for bad in ([-1.0], [1.0, 2.0], [float("nan")]):
         with pytest.raises(SceneError, match="virtual mass"):
             model.set_virtual_mass(bad)
+
+
+# -- walls: rigid by a flag, e and mu from the grain unless given (issue 46, item 4) -----------------
+
+def test_rigid_wall_rebounds_with_the_grain_restitution():
+    from warp_lbmdem.validation.cases_dem import wall_impact
+    mat = Material(E=1e7, nu=0.3, mu=0.2, e=0.7)
+    model, state, _, _ = wall_impact(mat, v=0.5, wall_kw={"rigid": True}, device=DEVICE)
+    # rigid: E* = E / (1 - nu^2), twice the same-material wall's; e and mu are the grain's
+    assert model._wall_moduli[0][0] == pytest.approx(mat.E / (1 - mat.nu**2), rel=1e-12)
+    assert model.wall_params.numpy()[0]["mu"] == pytest.approx(0.2)
+    assert float(state.velocity.numpy()[0, 2]) / 0.5 == pytest.approx(0.7, rel=0.02)
+
+
+def test_rigid_wall_with_explicit_e_and_mu_uses_them():
+    from warp_lbmdem.validation.cases_dem import wall_impact
+    mat = Material(E=1e7, nu=0.3, mu=0.2, e=0.7)
+    model, state, _, _ = wall_impact(mat, v=0.5, wall_kw={"rigid": True, "e": 0.4, "mu": 0.6}, device=DEVICE)
+    assert model.wall_params.numpy()[0]["mu"] == pytest.approx(0.6)
+    assert float(state.velocity.numpy()[0, 2]) / 0.5 == pytest.approx(0.4, rel=0.02)
+    # and an explicit e/mu on a Material(E=inf) wall: no warning, the given values
+    grain = Material(E=1e7, nu=0.3, mu=0.2, e=0.7)
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        m = ParticleModel([1e-3], grain, walls=[Wall(material=Material(E=math.inf), e=0.7, mu=0.2)], device=DEVICE)
+    assert m._wall_moduli[0][0] == pytest.approx(grain.E / (1 - grain.nu**2), rel=1e-12)
+
+
+def test_rigid_material_wall_taking_material_defaults_warns():
+    grain = Material(E=1e7, nu=0.3, mu=0.2, e=0.7)
+    with pytest.warns(RuntimeWarning, match=r"e = 0.3 \(the grain's 0.7\) and mu = 0.5 \(the grain's 0.2\).*rigid=True"):
+        m = ParticleModel([1e-3], grain, walls=[Wall(material=Material(E=math.inf))], device=DEVICE)
+    assert m.wall_params.numpy()[0]["mu"] == pytest.approx(0.5)  # what was asked for, but said aloud
+    with pytest.raises(SceneError, match="wall.rigid"):
+        Wall(rigid=True, material=Material(E=1e8))
+    with pytest.raises(SceneError, match="wall.e"):
+        Wall(rigid=True, e=0.0)
+    # the default wall stays the grain's own material (the packings and scenes use it)
+    soft = ParticleModel([1e-3], grain, walls=[Wall()], device=DEVICE)
+    assert soft._wall_moduli[0][0] == pytest.approx(grain.E / (2 * (1 - grain.nu**2)), rel=1e-12)
+
+
+def test_dem_solver_default_v_max_from_box_and_state():
+    from warp_lbmdem.dem import default_v_max
+    mat = Material(E=1e7, nu=0.3)
+    free = ParticleModel([1e-3], mat, device=DEVICE)
+    assert DEMSolver(free).v_max == 1.0  # no box, no state: the floor (the earlier fixed default)
+    tall = ParticleModel([1e-3], mat, box_lo=(0, 0, 0), box_hi=(0.01, 0.01, 0.2), device=DEVICE)
+    assert DEMSolver(tall).v_max == pytest.approx(math.sqrt(2 * 9.81 * 0.2))  # free fall over the box
+    st = tall.state([[0.005, 0.005, 0.1]], velocities=[[0, 0, -3.0]])
+    sol = DEMSolver(tall, state=st)
+    assert sol.v_max == pytest.approx(4.5) == default_v_max(tall, st)
+    assert sol.dt == pytest.approx(tall.critical_time_step(4.5))
+    assert DEMSolver(tall, v_max=0.3, state=st).v_max == 0.3  # given: kept

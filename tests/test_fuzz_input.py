@@ -86,7 +86,7 @@ def _near_bounds(f, rng):
     if not out:
         out = [rng.choice(WRONG)]
     v = rng.choice(out)
-    if f.type in ("int", "int_list") and math.isfinite(v):
+    if f.type in ("int", "int_list") and isinstance(v, (int, float)) and math.isfinite(v):
         v = int(round(v))
     if f.type in ("int_list", "float_list"):
         return [v] * rng.randint(1, 4)

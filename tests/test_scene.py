@@ -8,6 +8,7 @@ import pytest
 
 from warp_lbmdem.errors import SceneError
 from warp_lbmdem.scene import (
+    ALTERNATIVES,
     KINDS,
     SCHEMA,
     Scene,
@@ -87,6 +88,9 @@ def test_defaults_from_an_empty_file(tmp_path):
     for key, f in SCHEMA.items():
         if key == "flow.driver":  # "auto" resolves to the kind's driver
             assert s.get(key) == "pressure"
+        elif key in ALTERNATIVES:  # another way to give a stored key: reads back that key's value
+            assert f.default is None and s.get(key) == pytest.approx(
+                {"fluid.dynamic_viscosity_pa_s": 1000.0 * 1e-6, "material.density_kg_m3": 2650.0}[key])
         elif key != "scene.name":
             assert s.get(key) == f.default, key
     assert s.name == "empty"
@@ -251,3 +255,71 @@ def test_reference_markdown_lists_every_key():
     for key in SCHEMA:
         assert f"`{key}`" in md
     assert md.count("\n|") >= len(SCHEMA) + 1
+
+
+# -- issue 46, item 2: the settling scene's keys are honoured or refused ------------------------------
+
+SETTLE = ("[scene]\nkind = 'settling_sphere'\n[particles]\nradius_m = 7.5e-3\n[domain]\nsize_m = [0.06, 0.06, 0.09]\n")
+
+
+def test_density_and_viscosity_alternatives_resolve_to_the_same_scene(tmp_path):
+    by_gs = load_scene(write(tmp_path, SETTLE + "[material]\nspecific_gravity = 1.12\n[fluid]\ndensity_kg_m3 = 962.0\n"
+                                                 "kinematic_viscosity_m2_s = 1.2e-4\n", "a.toml"))
+    by_rho = load_scene(write(tmp_path, SETTLE + "[material]\ndensity_kg_m3 = 1120.0\n[fluid]\ndensity_kg_m3 = 962.0\n"
+                                                  f"dynamic_viscosity_pa_s = {962.0 * 1.2e-4!r}\n", "b.toml"))
+    assert by_rho.material.specific_gravity == pytest.approx(1.12, rel=1e-12)
+    assert by_rho.fluid.kinematic_viscosity_m2_s == pytest.approx(1.2e-4, rel=1e-12)
+    assert by_rho.get("material.density_kg_m3") == pytest.approx(1120.0) and by_rho.material.density_kg_m3 == pytest.approx(1120.0)
+    assert by_rho.fluid.dynamic_viscosity_pa_s == pytest.approx(962.0 * 1.2e-4, rel=1e-12)
+    # one resolved value: the alternatives are not stored or written out, the round trip is exact
+    d = scene_to_dict(by_rho)
+    assert "density_kg_m3" not in d["material"] and "dynamic_viscosity_pa_s" not in d["fluid"]
+    assert scene_from_dict(d) == by_rho and by_rho.with_overrides({"fluid.tau": 0.7}).fluid.kinematic_viscosity_m2_s \
+        == by_rho.fluid.kinematic_viscosity_m2_s
+    # both given and consistent: accepted; an override of one replaces the other from the file
+    both = load_scene(write(tmp_path, SETTLE + "[material]\nspecific_gravity = 1.12\ndensity_kg_m3 = 1120.0\n", "c.toml"))
+    assert both.material.specific_gravity == pytest.approx(1.12)
+    over = load_scene(write(tmp_path, SETTLE + "[material]\nspecific_gravity = 1.12\n", "d.toml"), ["material.density_kg_m3=1500"])
+    assert over.material.specific_gravity == pytest.approx(1.5)
+    assert by_gs.with_overrides({"fluid.dynamic_viscosity_pa_s": 0.0962}).fluid.kinematic_viscosity_m2_s == pytest.approx(1e-4)
+
+
+@pytest.mark.parametrize("text, keys", [
+    ("[material]\nspecific_gravity = 1.12\ndensity_kg_m3 = 1130.0\n", ("material.density_kg_m3", "material.specific_gravity")),
+    ("[fluid]\nkinematic_viscosity_m2_s = 1e-4\ndynamic_viscosity_pa_s = 0.10000001\n",
+     ("fluid.dynamic_viscosity_pa_s", "fluid.kinematic_viscosity_m2_s")),
+    ("[material]\ndensity_kg_m3 = 900.0\n", ("material.density_kg_m3",)),
+    ("[particles]\nrelease_position_m = [0.03, 0.03, 0.085]\n", ("particles.release_position_m", "domain.size_m")),
+    ("[particles]\nrelease_position_m = [0.005, 0.03, 0.05]\n", ("particles.release_position_m",)),
+    ("[domain]\nlateral = 'periodic'\n", ("domain.lateral",)),
+    ("[particles]\nsource = 'file'\nfile = 'p.npz'\n", ("particles.source",)),
+])
+def test_settling_conflicts_exit_2_naming_the_keys(tmp_path, capsys, text, keys):
+    from warp_lbmdem.cli import main
+    (tmp_path / "p.npz").write_bytes(b"")
+    # the sections of SETTLE and of the case merge: write them as one TOML document
+    import tomllib
+    doc = tomllib.loads(SETTLE)
+    for sec, body in tomllib.loads(text).items():
+        doc.setdefault(sec, {}).update(body)
+    lines = []
+    for sec, body in doc.items():
+        lines.append(f"[{sec}]")
+        lines += [f"{k} = {v!r}" for k, v in body.items()]
+    path = write(tmp_path, "\n".join(lines).replace("'", '"') + "\n")
+    rc = main(["run", str(path), "--plan", "--out", str(tmp_path / "run"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    for k in keys:
+        assert k in err, err
+
+
+def test_settling_defaults_and_keys_of_other_kinds(tmp_path):
+    s = load_scene(write(tmp_path, SETTLE))
+    assert s.domain.lateral == "walls"  # the box it builds (closed); an explicit 'periodic' is refused
+    assert s.particles.release_position_m is None and s.run.stop_height_m is None
+    s2 = s.with_overrides(["particles.release_position_m=[0.03, 0.03, 0.05]", "run.stop_height_m=0.02"])
+    assert s2.particles.release_position_m == (0.03, 0.03, 0.05) and s2.run.stop_height_m == 0.02
+    for key in ("particles.release_position_m=[0.001, 0.001, 0.001]", "run.stop_height_m=0.01"):
+        with pytest.raises(SceneError, match=key.split("=")[0] + ".*only by scene.kind = 'settling_sphere'"):
+            load_scene("default", [key])

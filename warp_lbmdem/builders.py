@@ -195,8 +195,18 @@ def build_settling(sim):
     ref = settling_reference(2.0 * a_m, sc.material.density_kg_m3, sc.fluid.density_kg_m3,
                              sc.fluid.kinematic_viscosity_m2_s, sc.run.gravity_m_s2)
     units.check_mach(ref["unbounded_velocity_m_s"], what="expected settling velocity")
-    # released in the upper part of the box, on the axis
-    start = np.array([[0.5 * lx, 0.5 * ly, lz - 2.5 * a_m - 0.1 * lz]])
+    x0 = sc.particles.release_position_m
+    if x0 is None:  # released in the upper part of the box, on the axis
+        start = np.array([[0.5 * lx, 0.5 * ly, lz - 2.5 * a_m - 0.1 * lz]])
+    else:
+        start = np.array([x0], dtype=np.float64)
+        box = (lx, ly, lz)  # the lattice's box: domain.size_m rounded to whole cells
+        bad = [a for a in range(3) if not a_m <= start[0, a] <= box[a] - a_m]
+        if bad:
+            raise SceneError(f"particles.release_position_m = {list(x0)} puts the sphere (radius {a_m:g} m) outside the "
+                             f"lattice's box {[round(b, 12) for b in box]} m (domain.size_m rounded to whole cells of "
+                             f"{units.dx:.4g} m) on axis {'xyz'[bad[0]]}: move it a cell inwards")
+    sim.release_position_m = [float(c) for c in start[0]]
     sim._init_grains(start, np.array([a_m]), moving=True,
                       box=(np.zeros(3), np.array([lx, ly, lz])), walls="box")
     sim._init_fluid()

@@ -42,6 +42,7 @@ __all__ = [
     "calibrated_beta",
     "hertz_rebound_ratio",
     "effective_moduli",
+    "default_v_max",
 ]
 
 
@@ -205,14 +206,27 @@ def hertz_contact_time(m_eff: float, r_eff: float, e_star: float, v_max: float) 
 class Wall:
     """Infinite plane through ``point`` with unit ``normal`` pointing into the domain.
 
-    ``velocity`` moves it (a piston); ``material`` defaults to the particles' material
-    (so a same-material wall has E* = E / (2 (1 - nu^2)); pass ``Material(E=math.inf)``
-    for a rigid wall)."""
+    ``velocity`` moves it (a piston). Its contact with a grain:
+
+    * ``rigid=True``: the wall does not deform (E_wall = inf, so E* = E / (1 - nu^2) of the grain),
+      and its restitution ``e`` and friction ``mu`` are the grain's unless given here: a sphere
+      dropped on it rebounds with the grain's e. This is the wall to use for a container.
+    * ``material`` (a :class:`Material`): the wall's own stiffness, e, mu and mu_r (``e``/``mu``
+      given here win). ``Material(E=math.inf)`` makes it rigid too; because a Material carries
+      e = 0.3 and mu = 0.5 by default, a rigid wall material whose e or mu differ from the grain's
+      (and are not given here) is warned about when the model is built: use ``rigid=True``.
+    * neither (the default, kept for the existing packings and scenes): a wall of the grain's own
+      material, as soft as the grain (E* = E / (2 (1 - nu^2))), with the grain's e and mu.
+
+    ``rigid=True`` with a material of finite E is refused (a contradiction)."""
 
     point: tuple = (0.0, 0.0, 0.0)
     normal: tuple = (0.0, 0.0, 1.0)
     velocity: tuple = (0.0, 0.0, 0.0)
     material: Material | None = None
+    rigid: bool = False
+    e: float | None = None
+    mu: float | None = None
 
     def __post_init__(self):
         n = np.asarray(self.normal, dtype=float)
@@ -224,6 +238,37 @@ class Wall:
             if v.shape != (3,) or not np.all(np.isfinite(v)):
                 raise SceneError(f"wall.{key} must be a finite 3-vector, got {getattr(self, key)!r}")
             object.__setattr__(self, key, tuple(float(c) for c in v))
+        if self.material is not None and not isinstance(self.material, Material):
+            raise SceneError(f"wall.material must be a Material, got {type(self.material).__name__}")
+        if not isinstance(self.rigid, (bool, np.bool_)):
+            raise SceneError(f"wall.rigid must be true or false, got {self.rigid!r}")
+        if self.rigid and self.material is not None and math.isfinite(self.material.E):
+            raise SceneError(f"wall.rigid = True contradicts its material's finite E = {self.material.E:g} Pa: "
+                             f"give one (rigid=True, or a material)")
+        if self.e is not None:
+            _check_range("wall.e", float(self.e), 0.0, 1.0, lo_open=True)
+        if self.mu is not None:
+            _check_range("wall.mu", float(self.mu), 0.0, None)
+
+    @property
+    def is_rigid(self) -> bool:
+        """True for ``rigid=True`` or a material with E = inf."""
+        return bool(self.rigid) or (self.material is not None and math.isinf(self.material.E))
+
+    def contact_material(self, grain: Material, own: bool = True) -> Material:
+        """The material this wall presents to ``grain``: its stiffness, e, mu and mu_r as the contact
+        law uses them (E* and G* from the pair, beta from e, mu, mu_r from this). ``own=False``: the
+        grain's e, mu and mu_r (``ParticleModel.set_material(walls_too=False)``), the wall's stiffness."""
+        if self.material is not None:
+            base = self.material
+        elif self.rigid:
+            base = replace(grain, E=math.inf)
+        else:
+            base = grain
+        if not own:
+            return replace(base, e=grain.e, mu=grain.mu, mu_r=grain.mu_r)
+        return replace(base, e=base.e if self.e is None else float(self.e),
+                       mu=base.mu if self.mu is None else float(self.mu))
 
 
 def _vec3(v):
@@ -280,9 +325,18 @@ class ParticleModel:
         if not isinstance(self.material, Material):
             raise SceneError(f"particles.material must be a Material, got {type(self.material).__name__}")
         self.walls = tuple(walls)
-        for w in self.walls:
+        for k, w in enumerate(self.walls):
             if not isinstance(w, Wall):
                 raise SceneError(f"walls must be Wall objects, got {type(w).__name__}")
+            if w.material is not None and math.isinf(w.material.E):
+                g = self.material
+                taken = [f"{name} = {getattr(w.material, attr):g} (the grain's {getattr(g, attr):g})"
+                         for name, attr, given in (("e", "e", w.e), ("mu", "mu", w.mu))
+                         if given is None and getattr(w.material, attr) != getattr(g, attr)]
+                if taken:
+                    warnings.warn(f"wall {k} is rigid by its Material(E=inf), whose {' and '.join(taken)} the "
+                                  f"contact takes: Wall(..., rigid=True) takes the grain's e and mu; give "
+                                  f"Wall(e=..., mu=...) to set them", RuntimeWarning, stacklevel=2)
         self.periodic = tuple(bool(p) for p in periodic)
         if len(self.periodic) != 3:
             raise SceneError(f"periodic must have 3 entries, got {periodic!r}")
@@ -373,7 +427,7 @@ class ParticleModel:
         wall_params = []
         self._wall_moduli = []
         for w in self.walls:
-            wm = w.material if (w.material is not None and walls_too) else material
+            wm = w.contact_material(material, own=walls_too)
             we, wg = effective_moduli(material, wm)
             q = kc.ContactParams()
             q.e_star = we
@@ -659,13 +713,39 @@ def _worst_overlap(model: ParticleModel, st: ParticleState):
     return float(w[i]), i, int(partner.numpy()[i])
 
 
+#: the smallest default v_max of DEMSolver (m/s): its earlier fixed default
+V_MAX_FLOOR = 1.0
+
+
+def default_v_max(model: "ParticleModel", state=None) -> float:
+    """The impact speed DEMSolver sizes its step for when not told (m/s): the largest of
+    :data:`V_MAX_FLOOR`, the free-fall speed sqrt(2 |g| H) over the model's box height H along
+    gravity (a grain dropped from the top of the box onto its floor), and 1.5 x the fastest grain of
+    ``state``. A faster grain later is caught by :meth:`DEMSolver.check_velocity`."""
+    v = V_MAX_FLOOR
+    g = float(np.linalg.norm(model.gravity))
+    if model.box_lo is not None and g > 0.0:
+        ghat = model.gravity / g
+        h = float(abs(np.dot(model.box_hi - model.box_lo, ghat)))
+        v = max(v, math.sqrt(2.0 * g * h))
+    if state is not None:
+        vel = state.velocity.numpy()
+        if vel.size:
+            v = max(v, 1.5 * float(np.max(np.linalg.norm(vel, axis=1))))
+    return v
+
+
 class DEMSolver:
     """Advances a :class:`ParticleState` by one DEM step.
 
     Args:
         model: the :class:`ParticleModel`.
         dt: default step (s); None: ``model.critical_time_step(v_max)``.
-        v_max: the largest impact speed expected (m/s), used for the Hertz contact time.
+        v_max: the largest impact speed expected (m/s), used for the Hertz contact time. None
+            (default): :func:`default_v_max` of the model and ``state`` — the largest of 1 m/s,
+            the free-fall speed sqrt(2 |g| H) over the box height H along gravity (when the model
+            has a box) and 1.5 x the fastest grain of ``state`` (when given).
+        state: the :class:`ParticleState` to be stepped (only read for the default v_max).
 
     Every step: (1) displacement check against the last neighbour build (one int flag
     read back), rebuild if a particle moved more than skin/2; (2) contact forces
@@ -673,9 +753,9 @@ class DEMSolver:
     gravity and ``state_in.external_force``/``external_torque``.
     """
 
-    def __init__(self, model: ParticleModel, dt: float | None = None, v_max: float = 1.0):
+    def __init__(self, model: ParticleModel, dt: float | None = None, v_max: float | None = None, state=None):
         self.model = model
-        self.v_max = float(v_max)
+        self.v_max = default_v_max(model, state) if v_max is None else float(v_max)
         self.dt_limit = model.critical_time_step(self.v_max)
         self.dt = self.dt_limit if dt is None else float(dt)
         self._check_dt(self.dt)

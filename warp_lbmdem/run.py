@@ -42,7 +42,7 @@ RESUME_MAY_CHANGE = frozenset({
     "scene.name", "scene.description",
     # where the run stops, not what its steps do (resuming to run longer, or to a tighter tolerance,
     # is what --resume is for); a fluidization's are per gradient step: kept for it, below
-    "run.max_steps", "run.min_steps", "run.convergence_tol",
+    "run.max_steps", "run.min_steps", "run.convergence_tol", "run.stop_height_m",
     # outputs: how often a checkpoint is written, how many USD frames
     "run.checkpoint_interval", "run.output_frames",
     # guards that stop a run with an error, never change a step (raised to get past that error)
@@ -257,7 +257,7 @@ def _finished_state(sim):
     if sim.scene.kind == "fluidization" or not sim.history.get("step"):
         return False, False, float("nan")
     change = sim._relative_change_per_1000()
-    converged = sim.step_count >= rp.min_steps and math.isfinite(change) and change < rp.convergence_tol
+    converged = sim.stop_reached(change)
     return converged or sim.step_count >= rp.max_steps, converged, change
 
 

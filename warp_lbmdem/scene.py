@@ -37,6 +37,7 @@ __all__ = [
     "SCHEMA",
     "SECTIONS",
     "KINDS",
+    "ALTERNATIVES",
     "Field",
     "Scene",
     "SceneInfo",
@@ -174,6 +175,7 @@ _FIELDS = [
     # [fluid]
     _num("fluid.density_kg_m3", "float", 1000.0, "Fluid density ρ_f (kg/m³).", gt=0),
     _num("fluid.kinematic_viscosity_m2_s", "float", 1e-6, "Fluid kinematic viscosity ν (m²/s).", gt=0),
+    _num("fluid.dynamic_viscosity_pa_s", "float", None, "Fluid dynamic viscosity μ (Pa·s), instead of fluid.kinematic_viscosity_m2_s: ν = μ / fluid.density_kg_m3 (the resolved scene keeps ν only). Both given: they must agree within 1e-9 (relative); an override of one replaces the other from the scene file.", gt=0),
     _num("fluid.tau", "float", 0.8, "LBM relaxation time τ (lattice units); with Δx it sets Δt = (τ−½)Δx²/(3ν).", gt=0.5, le=20),
     _enum("fluid.collision", ("trt", "bgk"), "Collision operator: TRT (τ-independent walls) or BGK (the source study's)."),
     _num("fluid.magic_lambda", "float", 0.1875, "TRT magic parameter Λ = (1/ω⁺−½)(1/ω⁻−½); 3/16 puts bounce-back walls half-way.", gt=0),
@@ -196,6 +198,7 @@ _FIELDS = [
     _num("material.friction", "float", 0.5, "Coulomb friction coefficient μ (grain–grain and grain–wall).", ge=0),
     _num("material.restitution", "float", 0.3, "Coefficient of restitution e (sets the contact damping).", gt=0, le=1, interval=True),
     _num("material.specific_gravity", "float", 2.65, "Grain specific gravity G_s; ρ_s = G_s · 1000 kg/m³.", gt=1),
+    _num("material.density_kg_m3", "float", None, "Grain density ρ_s (kg/m³), instead of material.specific_gravity: G_s = ρ_s / 1000 kg/m³ (the resolved scene keeps G_s only). Both given: they must agree within 1e-9 (relative); an override of one replaces the other from the scene file.", gt=WATER_DENSITY_KG_M3),
     _num("material.rolling_friction", "float", 0.0, "Rolling-resistance coefficient μ_r (constant directional torque); 0 = off.", ge=0),
     # [particles]
     _enum("particles.source", ("generate", "file"), "Generate the packing by DEM, or read positions and radii from an .npz file."),
@@ -215,6 +218,7 @@ _FIELDS = [
     _num("particles.deposition_s", "float", None, "Where the porosity calibration of a generated packing starts: the deposition parameter s (0 frictionless, the densest bed; 1 the loosest) that an earlier calibration of the same grains found (a run folder's packing.npz holds it in parameters.deposition_s). One deposition when it still gives particles.porosity within 0.005; else the usual search. Without it the search takes 3 to 6 depositions.", ge=0, le=1),
     _num("particles.stiffness_scale", "float", 1.0, "DEM reduced-stiffness factor applied to E (larger DEM step, softer grains).", gt=0, le=1, interval=True),
     _num("particles.radius_m", "float", None, "Sphere radius (m) for single-sphere scenes (sphere_array, settling_sphere).", gt=0),
+    _num("particles.release_position_m", "vec3", None, "settling_sphere: the sphere's centre [x, y, z] (m) at release, at least a radius inside domain.size_m on every axis. Default: on the box's axis, 2.5 radii + a tenth of the height below the lid.", ge=0),
     _num("particles.solid_fraction", "float", None, "Solid fraction φ of the simple cubic sphere array (π/6 = touching).", gt=0, le=0.5236, interval=True),
     # [flow]
     _enum("flow.driver", ("auto", "pressure", "body_force"), "How the flow is driven: \"pressure\" (inlet/outlet head difference; permeability, fluidization) or \"body_force\" (a body force equal to the gradient on a periodic sample; sphere_array, poiseuille). \"auto\" takes the scene kind's driver; a driver the kind does not implement is refused. A settling_sphere has no imposed flow."),
@@ -234,6 +238,7 @@ _FIELDS = [
     _num("run.dem_substeps", "int", 0, "DEM sub-steps per fluid step; 0 = ceil(Δt_LBM / stable Δt_DEM). Fewer than "
          "the stable count is an error naming both time steps.", ge=0),
     _bool("run.allow_fast_particles", False, "Allow grain speeds above the lattice Mach limit instead of failing."),
+    _num("run.stop_height_m", "float", None, "settling_sphere: stop when the sphere's centre is below this height (m) above the floor. A settling run never stops by the convergence test (its velocity plateaus mid-fall): it stops here or at run.max_steps.", gt=0),
     _num("run.gravity_m_s2", "float", 9.81, "Gravitational acceleration g (m/s²), acting along −z.", ge=0),
     _num("run.memory_limit_gb", "float", None, "Most memory (GiB, 2³⁰ bytes) the run may plan to use on its device "
          "(`lbmdem run --plan` prints the plan; `--memory-limit-gb` sets it from the command line). Unset: 90 % of "
@@ -254,11 +259,20 @@ _FIELDS = [
 
 #: key path -> Field, in documentation order.
 SCHEMA: dict[str, Field] = {f.key: f for f in _FIELDS}
-#: section -> key names, in documentation order.
+
+#: keys that are another way to give a stored key: resolved into it by the validation (the
+#: dataclass's property of the same name gives the value back), never stored or written out
+ALTERNATIVES: dict[str, str] = {
+    "fluid.dynamic_viscosity_pa_s": "fluid.kinematic_viscosity_m2_s",
+    "material.density_kg_m3": "material.specific_gravity",
+}
+
+#: section -> the stored key names (the dataclass fields), in documentation order.
 SECTIONS: dict[str, tuple[str, ...]] = {}
 for _f in _FIELDS:
     SECTIONS.setdefault(_f.section, ())
-    SECTIONS[_f.section] += (_f.name,)
+    if _f.key not in ALTERNATIVES:
+        SECTIONS[_f.section] += (_f.name,)
 del _f
 
 
@@ -345,6 +359,7 @@ class ParticleParams:
     deposition_s: float | None
     stiffness_scale: float
     radius_m: float | None
+    release_position_m: tuple[float, float, float] | None
     solid_fraction: float | None
 
     def size_classes(self) -> list[tuple[float, float, float]]:
@@ -396,6 +411,7 @@ class RunParams:
     dem_substeps_max: int
     dem_substeps: int
     allow_fast_particles: bool
+    stop_height_m: float | None
     gravity_m_s2: float
     memory_limit_gb: float | None
 
@@ -586,7 +602,7 @@ def _unknown_key_message(key: str) -> str:
         hint = f" Did you mean '{close[0]}'?" if close else ""
         what = "section" if "." not in key else "key"
         return f"unknown {what} '{key}' (allowed sections: {', '.join(SECTIONS)}).{hint}"
-    allowed = [f"{section}.{n}" for n in SECTIONS[section]]
+    allowed = [k for k in SCHEMA if k.split(".", 1)[0] == section]
     close = difflib.get_close_matches(key, allowed, n=1)
     hint = f" Did you mean '{close[0]}'?" if close else ""
     return f"unknown key '{key}' (allowed: {', '.join(allowed)}).{hint}"
@@ -675,8 +691,34 @@ REMOVED_KEYS = {
 }
 
 
-def _cross_check(v: dict[str, Any], base_dir: Path | None) -> None:
-    """Rules that involve more than one key."""
+def _resolve_alternatives(v: dict[str, Any], explicit) -> None:
+    """fluid.dynamic_viscosity_pa_s -> fluid.kinematic_viscosity_m2_s, material.density_kg_m3 ->
+    material.specific_gravity; both of a pair given must agree within 1e-9 (relative)."""
+    rho_f = v["fluid.density_kg_m3"]
+    convert = {"fluid.dynamic_viscosity_pa_s": (lambda mu: mu / rho_f, lambda nu: nu * rho_f),
+               "material.density_kg_m3": (lambda rho: rho / WATER_DENSITY_KG_M3, lambda g: g * WATER_DENSITY_KG_M3)}
+    for alt, target in ALTERNATIVES.items():
+        value = v[alt]
+        if value is None:
+            continue
+        to_target, from_target = convert[alt]
+        if target in explicit:
+            implied = from_target(v[target])
+            if abs(implied - value) > 1e-9 * abs(value):
+                raise SceneError(f"{alt} = {value!r} and {target} = {v[target]!r} disagree ({target} gives "
+                                 f"{alt} = {implied!r}): give one of them")
+        else:
+            v[target] = to_target(value)
+            msg = SCHEMA[target].check(v[target])
+            if msg:
+                raise SceneError(f"{alt} = {value!r} gives {target} = {v[target]!r}, which must be {msg}")
+        v[alt] = None
+
+
+def _cross_check(v: dict[str, Any], base_dir: Path | None, explicit=frozenset()) -> None:
+    """Rules that involve more than one key. ``explicit``: the keys the scene (file or overrides) set,
+    for the rules about a key that was set rather than defaulted."""
+    _resolve_alternatives(v, explicit)
     kind = v["scene.kind"]
     p_min, p_max = v["particles.size_min_m"], v["particles.size_max_m"]
     if not p_min < p_max:
@@ -737,6 +779,11 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None) -> None:
                              f"needs scene.kind 'permeability' or 'fluidization' with particles.frozen = true, or "
                              f"'sphere_array'; got scene.kind = '{kind}', particles.frozen = {v['particles.frozen']}")
 
+    for key in ("particles.release_position_m", "run.stop_height_m"):
+        if v[key] is not None and kind != "settling_sphere":
+            raise SceneError(f"{key} is used only by scene.kind = 'settling_sphere', got scene.kind = '{kind}': "
+                             f"leave it unset")
+
     drivers = KIND_DRIVERS[kind]
     if v["flow.driver"] == "auto":
         v["flow.driver"] = drivers[0] if drivers else "auto"
@@ -764,6 +811,24 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None) -> None:
         r, size = v["particles.radius_m"], v["domain.size_m"]
         if 2 * r >= min(size):
             raise SceneError(f"particles.radius_m must be < half the smallest box side ({min(size) / 2}), got {r}")
+        x0 = v["particles.release_position_m"]
+        if x0 is not None:
+            bad = [f"{'xyz'[a]} = {x0[a]!r} not in [{r!r}, {size[a] - r!r}]" for a in range(3)
+                   if not r <= x0[a] <= size[a] - r]
+            if bad:
+                raise SceneError(f"particles.release_position_m must put the sphere (radius {r!r} m) inside the box "
+                                 f"domain.size_m = {list(size)} by at least a radius on every axis: "
+                                 f"{'; '.join(bad)}")
+        # the settling box is closed (walls on every face) and holds one generated sphere
+        if v["domain.lateral"] != "walls":
+            if "domain.lateral" in explicit:
+                raise SceneError(f"domain.lateral = {v['domain.lateral']!r} is not implemented for scene.kind = "
+                                 f"'settling_sphere': its box has walls on every face (set 'walls' or leave it unset)")
+            v["domain.lateral"] = "walls"
+        if v["particles.source"] != "generate":
+            raise SceneError(f"particles.source = {v['particles.source']!r} is not used by scene.kind = "
+                             f"'settling_sphere' (one sphere of particles.radius_m at particles.release_position_m): "
+                             f"leave it unset")
     elif kind == "poiseuille":
         need("domain.size_m", "channel size [lx, ly, lz]")
     elif kind == "image":
@@ -856,10 +921,14 @@ def scene_from_dict(data: Mapping, overrides=None, *, source: str | None = None,
 
     where = f" (in scene file '{source}')" if source and source != "<dict>" else ""
     overridden = set()
-    for key, value in _flatten_overrides(overrides).items():
+    over = _flatten_overrides(overrides)
+    partners = {**ALTERNATIVES, **{t: a for a, t in ALTERNATIVES.items()}}
+    for key, value in over.items():
         if key not in SCHEMA:
             raise SceneError(_unknown_key_message(key) + " (from an override)")
         overridden.add(key)
+        if key in partners and partners[key] not in over:
+            flat.pop(partners[key], None)  # an override of one way to give a value replaces the other
         if value is None:
             flat.pop(key, None)  # back to the default
         else:
@@ -877,7 +946,7 @@ def scene_from_dict(data: Mapping, overrides=None, *, source: str | None = None,
     if values["scene.name"] is None:
         values["scene.name"] = default_name
     try:
-        _cross_check(values, None)
+        _cross_check(values, None, explicit=frozenset(flat))
     except SceneError as e:
         raise SceneError(f"{e}{where}{' with overrides' if overridden and where else ''}") from None
     return _build(values, source)
@@ -972,6 +1041,10 @@ def scene_reference_markdown() -> str:
         "`run.min_steps ≤ run.max_steps`; `sphere_array` needs `particles.solid_fraction`, `particles.radius_m` and "
         "periodic lateral boundaries; `settling_sphere` needs `particles.radius_m` and `domain.size_m`; `poiseuille` "
         "needs `domain.size_m`; `image` needs `image.voxel_size_m` and `image.file` (an existing file; a raw one exactly "
-        "`image.shape` × `image.dtype` bytes; from Python an array instead), and `image.tensor` needs `scene.kind = \"image\"`; `fluidization` needs `domain.flow_axis = \"z\"` and `flow.direction = \"forward\"` (upward).",
+        "`image.shape` × `image.dtype` bytes; from Python an array instead), and `image.tensor` needs `scene.kind = \"image\"`; `fluidization` needs `domain.flow_axis = \"z\"` and `flow.direction = \"forward\"` (upward); "
+        "`fluid.dynamic_viscosity_pa_s` and `material.density_kg_m3` are other ways to give `fluid.kinematic_viscosity_m2_s` "
+        "and `material.specific_gravity` (both of a pair must agree within 1e-9; the resolved scene keeps the latter); "
+        "`particles.release_position_m` and `run.stop_height_m` are for `settling_sphere` only, whose box has walls on every "
+        "face (an explicit `domain.lateral = \"periodic\"` or `particles.source = \"file\"` is refused).",
     ]
     return "\n".join(rows + notes) + "\n"

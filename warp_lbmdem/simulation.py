@@ -792,10 +792,21 @@ class Simulation:
                     progress.set_postfix({k: f"{v:.3g}" for k, v in info.items()})
             if on_check is not None:
                 on_check(self)
-            if self.step_count >= rp.min_steps and math.isfinite(change) and change < rp.convergence_tol:
+            if self.stop_reached(change):
                 converged = True
                 break
         return self._results(time.perf_counter() - t0, converged=converged, change=change)
+
+    def stop_reached(self, change):
+        """Whether :meth:`run` stops at the current check (besides run.max_steps): the convergence test
+        (relative change of the primary figure per 1000 steps below run.convergence_tol after
+        run.min_steps), except for a settling sphere, a transient whose velocity plateaus mid-fall: it
+        stops only when its centre is below run.stop_height_m (when set), else at run.max_steps."""
+        rp = self.scene.run
+        if self.scene.kind == "settling_sphere":
+            h = self.history.get("height_m")
+            return rp.stop_height_m is not None and bool(h) and h[-1] < rp.stop_height_m
+        return self.step_count >= rp.min_steps and math.isfinite(change) and change < rp.convergence_tol
 
     def _run_fluidization(self, progress, on_check, t0):
         """Raise the upward head in the scene's steps; at each, run to steady state (or run.max_steps)
@@ -987,13 +998,16 @@ class Simulation:
 
     def settling_summary(self):
         """Terminal velocity (the plateau's mean speed, from the displacement) against a drag law with
-        wall correction."""
+        wall correction; where the run stopped (``stop``: "stop_height" or "max_steps")."""
         sc = self.scene
         h = self.history
         w = np.asarray(h.get("settling_velocity_m_s", []), dtype=float)
         out = {}
         if w.size == 0:
             return out
+        stopped = sc.run.stop_height_m is not None and h["height_m"][-1] < sc.run.stop_height_m
+        out["stop"] = "stop_height" if stopped else "max_steps"
+        out["release_position_m"] = getattr(self, "release_position_m", None)
         plateau = terminal_velocity(h["step"], h["height_m"], w, self.units.dt)
         w_t = plateau["terminal_velocity_m_s"]
         out.update(plateau)

@@ -66,12 +66,14 @@ def run_impact(model, state, solver, overlap_fn, max_steps):
     return f_max, d_max, n_contact * solver.dt
 
 
-def wall_impact(material, v, r=1e-3, vt=0.0, wall_material=None, steps_per_tc=200, omega=None, device="cpu"):
+def wall_impact(material, v, r=1e-3, vt=0.0, wall_material=None, steps_per_tc=200, omega=None, device="cpu",
+                wall_kw=None):
     """A sphere of radius r hitting the plane z = 0 at normal speed v (tangential vt), no gravity.
+    ``wall_kw``: more :class:`Wall` arguments (``rigid``, ``e``, ``mu``).
 
     Returns (model, state after the rebound, (δ_th, F_th, t_th), (F_max, δ_max, t_c measured)).
     """
-    model = ParticleModel([r], material, walls=[Wall((0, 0, 0), (0, 0, 1), material=wall_material)], gravity=NO_G,
+    model = ParticleModel([r], material, walls=[Wall((0, 0, 0), (0, 0, 1), material=wall_material, **(wall_kw or {}))], gravity=NO_G,
                           device=device)
     e_star = model._wall_moduli[0][0]
     m = float(model.mass_np[0])
