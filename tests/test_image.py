@@ -275,3 +275,70 @@ def test_duct_image_with_lateral_walls_against_the_series():
     series = sum(math.tanh(n * math.pi * a / (2 * b)) / n**5 for n in range(1, 40, 2))
     K = b**2 / 12.0 * (1.0 - 192.0 * b / (math.pi**5 * a) * series) * a / (a + 2) * vox**2
     assert r.K_m2 == pytest.approx(K, rel=0.02)
+
+
+# ----------------------------------------------------------------------------- a packing: grains and voxels
+def _plane_k(sim, planes, fit):
+    """k (lattice units, up to a constant) of ``sim``'s current field measured as Simulation.measure does,
+    between ``planes``: two planes (a packed bed) or the slope fitted over every plane (an image)."""
+    rho, vel = sim.fluid_state.rho_numpy(), sim.fluid_state.velocity_numpy()
+    w = 1.0 - np.asarray(sim.solid_fraction)
+    z_a, z_b = planes
+    p = [float(np.sum(rho[z] * w[z]) / np.sum(w[z])) for z in range(z_a, z_b + 1)]
+    drho = -np.polyfit(np.arange(z_a, z_b + 1.0), p, 1)[0] * (z_b - z_a) if fit else p[0] - p[-1]
+    flux = (rho * vel[..., 2] * w)[z_a:z_b + 1].sum(axis=(1, 2)) / (rho.shape[1] * rho.shape[2])
+    return float(np.mean(flux)) / float(np.mean(rho[z_a:z_b + 1])) / drho * (z_b - z_a)
+
+
+def test_voxelised_packing_image_against_the_grain_path(tmp_path):
+    """A packing run through the grain path (particles.source = "file", fluid.solid_boundary = "bounce_back",
+    8 cells/d) and its solid nodes (sim.solid_links.solid, the bed without the z buffers) run as an image
+    (voxel = the bed's Δx, same buffers, lateral periodic, τ, gradient): the same lattice, so the same
+    steady field (measured: |Δρ| 4e-7, |Δu| 4e-4 of max u); k differs only by the measurement. The bed
+    takes the pressure at two planes at the packing's region (19 and 38 of 58 here, 2 mm of the 6 mm
+    bed), the image fits the slope over every plane from a sixth of the sample from each end (11 to 47):
+    measured k_image / k_bed − 1 = −7.3 % (k_bed 0.0687, k_image 0.0636 m/s), of which the bed's two
+    planes against a fit over the same span −9.8 % (a jittered simple cubic bed: the planes cut the
+    grains at a phase) and the image's longer span +2.7 %. Each path's k is reproduced from the other
+    path's field with its rule to 1e-3; the k's agree within 10 %."""
+    from test_packing_file import A, full_arrays, lattice
+
+    from warp_lbmdem.simulation import Simulation
+
+    nx, ny, nz = 3, 3, 6
+    x, r = lattice(nx, ny, nz)
+    x = x + np.random.default_rng(0).uniform(-0.04 * A, 0.04 * A, x.shape)  # still 0.02 mm apart at least
+    arrays = full_arrays(x, r, nx, ny, nz)
+    arrays["region_hi"] = np.array([nx * A, ny * A, (nz - 2) * A])
+    np.savez(tmp_path / "bed.npz", **arrays)
+    run = {"max_steps": 20000, "min_steps": 1000, "convergence_tol": 1e-5, "check_interval": 200}
+    bed_sc = load_scene("default", ["scene.kind='permeability'", "particles.source='file'",
+                                    f"particles.file='{tmp_path / 'bed.npz'}'", "fluid.solid_boundary='bounce_back'",
+                                    "domain.cells_per_diameter=8", "domain.lateral='periodic'", "fluid.tau=1.0",
+                                    "domain.buffer_cells=2"] + [f"run.{k}={v}" for k, v in run.items()])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        bed = Simulation(bed_sc, device="cpu")
+        rb = bed.run()
+    buf = bed_sc.domain.buffer_cells
+    solid = bed.solid_links.solid
+    assert not solid[:buf].any() and not solid[-buf:].any()  # the buffers are fluid
+    f = bed_sc.fluid
+    img_sc = image_scene(bed.units.dx, fluid={"kinematic_viscosity_m2_s": f.kinematic_viscosity_m2_s,
+                                              "density_kg_m3": f.density_kg_m3},
+                         flow={"hydraulic_gradient": bed_sc.flow.gradients[0]}, domain={"buffer_cells": buf}, run=run)
+    img, ri = run_image(img_sc, solid[buf:-buf])
+    assert rb.converged and ri.converged
+    assert img.shape == bed.shape and (img.rho_low, img.rho_high) == (bed.rho_low, bed.rho_high)
+    assert np.array_equal(np.asarray(img.solid_fraction) > 0.5, solid)  # the same lattice
+    assert ri.extra["connected_porosity"] == pytest.approx(ri.porosity)
+    assert ri.porosity == pytest.approx(rb.porosity, abs=0.005)  # voxels against the spheres' volume
+    u_max = np.abs(bed.fluid_state.velocity_numpy()).max()
+    assert np.abs(img.fluid_state.velocity_numpy() - bed.fluid_state.velocity_numpy()).max() < 2e-3 * u_max
+    assert rb.extra["measurement_planes"] == [19, 38] and ri.extra["measurement_planes"] == [11, 47]
+    # each k is the other field measured with its rule: the difference is the measurement's
+    ratio = _plane_k(bed, img.planes, True) / _plane_k(bed, bed.planes, False)
+    assert ri.k_m_s / rb.k_m_s == pytest.approx(ratio, rel=1e-3)
+    assert ri.k_m_s / rb.k_m_s == pytest.approx(_plane_k(img, img.planes, True) / _plane_k(img, bed.planes, False),
+                                                rel=1e-3)
+    assert ri.k_m_s == pytest.approx(rb.k_m_s, rel=0.10)
