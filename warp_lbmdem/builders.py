@@ -13,22 +13,14 @@ import numpy as np
 
 from .errors import SceneError
 from .lbm import FluidModel
-from .units import LatticeUnits, check_lattice_drive
+from .references import mass_median_diameter, settling_reference
+from .units import G, LatticeUnits, check_lattice_drive
 
 __all__ = ["BUILDERS", "stages_for"]
 
 
-def _sim_names():
-    """(G, mass_median_diameter, settling_reference) of the simulation module (imported here, not at the
-    top: the simulation imports this module)."""
-    from .simulation import G, mass_median_diameter, settling_reference
-
-    return G, mass_median_diameter, settling_reference
-
-
 def build_bed(sim):
     """A packed bed (permeability, fluidization): the packing's box, pressure faces on z, grains frozen or moving."""
-    mass_median_diameter = _sim_names()[1]
     sc = sim.scene
     pk = sim._get_packing()
     if sim.memory_plan.estimated:  # planned on the box the packing generator would make: now the real one
@@ -95,7 +87,6 @@ def build_bed(sim):
 
 def build_sphere_array(sim):
     """One sphere in a periodic cube (the simple cubic array of Zick & Homsy), driven by a body force."""
-    G = _sim_names()[0]
     sc = sim.scene
     phi = sc.particles.solid_fraction
     a_m = sc.particles.radius_m
@@ -125,7 +116,6 @@ def build_sphere_array(sim):
 
 
 def body_force_gradient_scale(sim, units, n):
-    G = _sim_names()[0]
     """Keep the lattice body force small enough for Ma < 0.05 (Stokes flow is linear)."""
     i = sim.scene.flow.hydraulic_gradient
     g_lu = units.acceleration_to_lattice(i * G)
@@ -137,7 +127,6 @@ def body_force_gradient_scale(sim, units, n):
 
 def build_channel(sim):
     """A duct with walls on the lateral axes, periodic along the flow, driven by a body force (poiseuille)."""
-    G = _sim_names()[0]
     sc = sim.scene
     size = sc.domain.size_m
     if size is None:
@@ -174,7 +163,6 @@ def build_channel(sim):
 
 def build_settling(sim):
     """One sphere released at rest in a closed box of viscous fluid (walls on every face)."""
-    settling_reference = _sim_names()[2]
     sc = sim.scene
     size = sc.domain.size_m
     a_m = sc.particles.radius_m

@@ -1,10 +1,8 @@
 """Workflow subcommands of ``lbmdem``: run."""
 
-import time
-from pathlib import Path
-
 
 def _cmd_run(args):
+    from .output import output_folder
     from .run import run_scene
     from .scene import load_scene, parse_set
 
@@ -25,7 +23,7 @@ def _cmd_run(args):
         print(plan.report())
         plan.check()
         return 0
-    out = Path(args.out) if args.out else Path("runs") / f"{scene.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    out = output_folder(args.out, scene.name)
     say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
     say(f"scene {scene.name} ({scene.kind}) → {out}")
     if scene.particles.seeds is not None:

@@ -27,7 +27,7 @@ import numpy as np
 from .convergence import convergence_study
 from .errors import SceneError
 from .output import RunFolder
-from .simulation import G
+from .units import G
 
 __all__ = ["run_ladder", "EXPECTED_ORDER"]
 

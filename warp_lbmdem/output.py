@@ -23,6 +23,7 @@ import math
 import os
 import re
 import shutil
+import time
 import secrets
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -211,6 +212,13 @@ def atomic_save_npz(path, compressed: bool = False, **arrays) -> Path:
 # ---------------------------------------------------------------------------
 # Run folder
 # ---------------------------------------------------------------------------
+
+
+def output_folder(out, *parts) -> Path:
+    """``--out`` as given, else ``runs/<part>-…-<time>`` (the default folder of a run or a study)."""
+    if out:
+        return Path(out)
+    return Path("runs") / "-".join([*(str(p) for p in parts if p), time.strftime("%Y%m%d-%H%M%S")])
 
 
 class RunFolder:

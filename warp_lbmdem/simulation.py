@@ -26,27 +26,14 @@ from .kernels import integrate as ki
 from .kernels import voxelize as vk
 from .errors import SceneError, StabilityError
 from .lbm import FluidModel, FluidSolver
-from .units import LatticeUnits, check_lattice_drive
+from .references import carman_kozeny_k, settling_reference, terminal_velocity  # noqa: F401 (carman_kozeny_k: public here)
+from .units import G, LatticeUnits, check_lattice_drive  # noqa: F401
 
 __all__ = ["Simulation", "Results", "carman_kozeny_k"]
 
-G = 9.81
 # a moving bed is re-voxelised once some grain has moved this many cells since the last
 # voxelisation; in between only the grains' velocities (U_p + ω × r) are refreshed
 REVOXELISE_CELLS = 0.05
-
-
-def mass_median_diameter(d):
-    """d50 as a sieve gives it: the diameter below which half the grains' mass lies."""
-    d = np.sort(np.asarray(d, dtype=np.float64))
-    m = np.cumsum(d**3)
-    return float(np.interp(0.5 * m[-1], m, d))
-
-
-def carman_kozeny_k(d_m, porosity, nu=1e-6, g=G):
-    """Hydraulic conductivity (m/s) from Carman–Kozeny: K = d² n³ / (180 (1 − n)²), k = K g / ν."""
-    K = d_m**2 * porosity**3 / (180.0 * (1.0 - porosity) ** 2)
-    return K * g / nu
 
 
 class _StageClock:
@@ -66,65 +53,6 @@ class _StageClock:
         t = time.perf_counter()
         self.timers[name] = self.timers.get(name, 0.0) + (t - self.t)
         self.t = t
-
-
-def settling_reference(d, rho_s, rho_f, nu, g=G, box_width_m=None):
-    """Terminal velocity of a sphere: Schiller–Naumann drag, C_D = 24/Re (1 + 0.15 Re^0.687)
-    (within about 5 % of the standard drag curve for Re < 800), times the Di Felice (1996)
-    wall factor ((1 − λ)/(1 − 0.33 λ))^α, α = (3.3 + 0.085 Re)/(1 + 0.1 Re), λ = d / D,
-    written for a tube of diameter D and used here for a square box of side L with the
-    area-equivalent diameter D = L √(4/π)."""
-    w = (rho_s - rho_f) * g * d * d / (18.0 * rho_f * nu)  # Stokes start
-    for _ in range(200):
-        re = max(w * d / nu, 1e-12)
-        cd = 24.0 / re * (1.0 + 0.15 * re**0.687)
-        w_new = math.sqrt(4.0 * (rho_s - rho_f) * g * d / (3.0 * rho_f * cd))
-        if abs(w_new - w) < 1e-12 * w_new:
-            break
-        w = 0.5 * (w + w_new)
-    re = w * d / nu
-    factor = 1.0
-    if box_width_m:
-        lam = d / (box_width_m * math.sqrt(4.0 / math.pi))
-        alpha = (3.3 + 0.085 * re) / (1.0 + 0.1 * re)
-        for _ in range(50):  # the wall factor depends on the (wall-corrected) Reynolds number
-            alpha = (3.3 + 0.085 * re) / (1.0 + 0.1 * re)
-            factor = ((1.0 - lam) / (1.0 - 0.33 * lam)) ** alpha
-            re = w * factor * d / nu
-    return {"reference_velocity_m_s": w * factor, "unbounded_velocity_m_s": w, "wall_factor": factor,
-            "reference_reynolds": w * factor * d / nu,
-            "reference_source": "Schiller-Naumann drag + Di Felice (1996) wall factor"}
-
-
-def terminal_velocity(steps, heights, velocities, dt, level=0.97):
-    """Terminal (plateau) speed of a settling grain from its sampled height and vertical velocity.
-
-    The instantaneous velocity jitters by a few per cent (the momentum of cells that change status
-    at the grain's surface is booked in one step), so its largest sample overstates the terminal
-    speed.  The plateau is the run of samples whose 3-sample running mean speed is at least
-    ``level`` × its largest value (after the acceleration, before the floor); the terminal speed
-    is the displacement over that window divided by its duration.  Fewer than 3 samples in the
-    window: the largest sampled speed.
-    """
-    steps = np.asarray(steps, dtype=float)
-    z = np.asarray(heights, dtype=float)
-    speed = -np.asarray(velocities, dtype=float)
-    n = speed.size
-    out = {"terminal_velocity_peak_m_s": float(np.max(speed)) if n else float("nan")}
-    smooth = np.convolve(speed, np.ones(3) / 3.0, mode="same") if n >= 3 else speed
-    if n >= 3:
-        smooth[0], smooth[-1] = speed[0], speed[-1]
-    inside = np.flatnonzero(smooth >= level * np.max(smooth)) if n else np.array([], dtype=int)
-    if inside.size and inside[-1] - inside[0] + 1 >= 3:
-        a, b = int(inside[0]), int(inside[-1])
-        w_t = float((z[a] - z[b]) / ((steps[b] - steps[a]) * dt))
-        scatter = float(np.std(speed[a:b + 1]) / max(np.mean(speed[a:b + 1]), 1e-30))
-        out.update(terminal_velocity_m_s=w_t, terminal_window_steps=[int(steps[a]), int(steps[b])],
-                   terminal_velocity_scatter=scatter, terminal_velocity_estimator="plateau displacement")
-    else:
-        out.update(terminal_velocity_m_s=out["terminal_velocity_peak_m_s"], terminal_window_steps=None,
-                   terminal_velocity_scatter=float("nan"), terminal_velocity_estimator="largest sample")
-    return out
 
 
 @dataclass

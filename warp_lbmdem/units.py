@@ -24,9 +24,10 @@ from dataclasses import dataclass
 
 from .errors import SceneError, StabilityError
 
-__all__ = ["LatticeUnits", "CS", "MA_WARN", "MA_MAX", "check_tau", "omega_minus_from_lambda", "check_conversion",
+__all__ = ["LatticeUnits", "G", "CS", "MA_WARN", "MA_MAX", "check_tau", "omega_minus_from_lambda", "check_conversion",
            "check_lattice_drive", "CONVERSION_RANGE", "MIN_LATTICE_DRIVE"]
 
+G = 9.81  # standard gravity (m/s²): hydraulic gradients and heads are in units of ρ_f G
 CS = 1.0 / math.sqrt(3.0)  # lattice speed of sound
 MA_WARN = 0.05
 MA_MAX = 0.1

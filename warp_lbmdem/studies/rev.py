@@ -268,12 +268,12 @@ def write_rev(result, out):
 
 # ---------------------------------------------------------------------------- command line
 def _cmd_rev(args):
+    from ..output import output_folder
     from ..scene import parse_set
 
     overrides = parse_set(args.set or [])
     sizes = parse_sizes(args.sizes)
-    out = Path(args.out) if args.out else Path("runs") / f"rev-{Path(str(args.scene)).stem}-" \
-        f"{time.strftime('%Y%m%d-%H%M%S')}"
+    out = output_folder(args.out, "rev", Path(str(args.scene)).stem)
     if out.exists() and not out.is_dir():
         raise SceneError(f"--out '{out}' is a file: name a folder (rev.json and rev.png are written in it)")
     say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))

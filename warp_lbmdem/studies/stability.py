@@ -268,9 +268,9 @@ def _floats(text):
 
 
 def _cmd_stability(args):
-    from pathlib import Path
+    from ..output import output_folder
 
-    out = Path(args.out) if args.out else Path("runs") / f"stability-{time.strftime('%Y%m%d-%H%M%S')}"
+    out = output_folder(args.out, "stability")
     say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
     colls = tuple(c.strip() for c in args.collisions.split(",") if c.strip())
     for c in colls:

@@ -43,7 +43,6 @@ from ..errors import SceneError, StabilityError
 __all__ = ["parse_sweeps", "settings_grid", "zick_homsy_K", "reference_k", "run_tradeoff", "write_tradeoff",
            "drag_coefficient_from_k", "format_table"]
 
-G = 9.81
 DATA = Path(__file__).resolve().parents[1] / "data"
 
 #: short names for labels
@@ -362,12 +361,12 @@ def format_table(result):
 
 # ---------------------------------------------------------------------------- command line
 def _cmd_tradeoff(args):
+    from ..output import output_folder
     from ..scene import parse_set
 
     sweeps = parse_sweeps(args.sweep or [])
     overrides = parse_set(args.set or [])
-    out = Path(args.out) if args.out else Path("runs") / f"tradeoff-{Path(str(args.scene)).stem}-" \
-        f"{time.strftime('%Y%m%d-%H%M%S')}"
+    out = output_folder(args.out, "tradeoff", Path(str(args.scene)).stem)
     say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
     result = run_tradeoff(args.scene, sweeps, device=args.device, overrides=overrides,
                           one_at_a_time=args.one_at_a_time, log=say)
