@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import SceneError
+from .references import mass_median_diameter
 from .units import check_conversion
 
 __all__ = ["MemoryPlan", "LevelPlan", "plan_memory", "device_memory", "host_memory", "INDEX_LIMIT",
@@ -120,12 +121,6 @@ def _whole(x) -> float | int:
     return int(x) if math.isfinite(x) else math.inf
 
 
-def _mass_median(d) -> float:
-    d = np.sort(np.asarray(d, dtype=np.float64))
-    m = np.cumsum(d**3)
-    return float(np.interp(0.5 * m[-1], m, d))
-
-
 # ----------------------------------------------------------------------------- what the lattice is cut from
 @dataclass
 class Geometry:
@@ -191,7 +186,7 @@ def _bed_geometry(scene, packing, count=None):
     with np.errstate(over="ignore", invalid="ignore"):
         bottom = float(np.min(x[:, 2] - r))
         top = float(np.max(x[:, 2] + r))
-        g = Geometry(d_ref=_mass_median(2.0 * r), length_key=f"{name}'s radii (d50)", n_grains=len(r),
+        g = Geometry(d_ref=mass_median_diameter(2.0 * r), length_key=f"{name}'s radii (d50)", n_grains=len(r),
                      r_max=float(np.max(r)), r_min=float(np.min(r)),
                      solid_volume=float(np.sum(4.0 / 3.0 * math.pi * r**3)),
                      surface=float(np.sum(4.0 * math.pi * r**2)), lateral=(float(hi[0] - lo[0]), float(hi[1] - lo[1])),
