@@ -162,6 +162,9 @@ class StepConfig:
     # to the cell's rest population, so the step conserves mass as the half-way bounce-back does
     # (off: a probe; the linear rule then drifts by ~1e-9 of the mass a step in a closed box)
     interpolation_mass_fix: bool = True
+    # fp16 dither of a block of a lattice split over MPI ranks: the cell hash takes the global cell
+    # index (the local one + seed[2], the block's first cell), so the rounding is one rank's
+    global_hash: bool = False
 
     @property
     def storage_dtype(self):
@@ -1280,7 +1283,10 @@ def make_step_kernel(cfg: StepConfig):
             # bits of it times an odd constant (a bijection, so each is uniform).  Four operations per
             # population (docs/performance.md entries 7, 14 and 15: fp16 storage is bound by
             # instruction issue)
-            h = wp.uint32(wp.randi(wp.rand_init(seed[1], cell)))
+            hc = cell
+            if wp.static(cfg.global_hash):
+                hc = cell + seed[2]
+            h = wp.uint32(wp.randi(wp.rand_init(seed[1], hc)))
         for q in range(Q):
             if wp.static(DITHER):
                 v = float(out[q])

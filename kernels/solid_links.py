@@ -15,6 +15,24 @@ import warp as wp
 
 from .voxelize import box_cell
 
+@wp.func
+def block_cell(b: wp.vec4i, nx: int, ny: int, nz: int, pz: int, z_off: int, nz_block: int) -> int:
+    """The index in a block of nz_block z-layers from layer z_off of the lattice cell ``box_cell`` found
+    (-1 outside the block).  The node's coordinates stay the whole lattice's, so a block's solid nodes
+    and wall distances are bit for bit the whole lattice's."""
+    if b[3] < 0:
+        return -1
+    k = b[3] / (nx * ny)
+    kb = k - z_off
+    if pz != 0:
+        kb = kb % nz
+        if kb < 0:
+            kb = kb + nz
+    if kb < 0 or kb >= nz_block:
+        return -1
+    return b[3] - k * nx * ny + kb * nx * ny
+
+
 # the link kernel visits the cells within r + LINK_REACH of a centre: a D3Q19 link is at most √2 long
 LINK_REACH = 1.5
 
@@ -30,18 +48,24 @@ def mark_centres_inside(
     py: int,
     pz: int,
     span: int,
+    z_off: int,
+    nz_block: int,
     flags: wp.array(dtype=wp.uint8),
 ):
-    """flags[cell] = 1 where the cell's node lies inside grain p (strictly: |x − c| < r)."""
+    """flags[cell] = 1 where the cell's node lies inside grain p (strictly: |x − c| < r).
+
+    (nx, ny, nz, periodic) are the whole lattice's; the flags are those of the block of nz_block
+    layers from layer z_off (the whole lattice: 0 and nz), indexed in the block."""
     p, t = wp.tid()
     c = pos[p]
     r = radius[p]
     b = box_cell(c, r, t, span, nx, ny, nz, px, py, pz)
-    if b[3] < 0:
+    cell = block_cell(b, nx, ny, nz, pz, z_off, nz_block)
+    if cell < 0:
         return
     d = wp.vec3(float(b[0]) + 0.5, float(b[1]) + 0.5, float(b[2]) + 0.5) - c
     if wp.dot(d, d) < r * r:
-        flags[b[3]] = wp.uint8(1)
+        flags[cell] = wp.uint8(1)
 
 
 @wp.kernel(enable_backward=False)
@@ -55,6 +79,8 @@ def cut_link_distances(
     py: int,
     pz: int,
     span: int,
+    z_off: int,
+    nz_block: int,
     link_mask: wp.array(dtype=wp.uint32),
     link_base: wp.array(dtype=wp.int32),
     src_offsets: wp.array(dtype=wp.vec3i),
@@ -70,7 +96,7 @@ def cut_link_distances(
     c = pos[p]
     r = radius[p]
     b = box_cell(c, r + LINK_REACH, t, span, nx, ny, nz, px, py, pz)
-    cell = b[3]
+    cell = block_cell(b, nx, ny, nz, pz, z_off, nz_block)
     if cell < 0:
         return
     m = link_mask[cell]

@@ -12,7 +12,6 @@ import math
 import numpy as np
 
 from .errors import SceneError
-from .lbm import FluidModel
 from .references import mass_median_diameter, settling_reference
 from .units import G, LatticeUnits, check_lattice_drive
 
@@ -64,7 +63,7 @@ def build_bed(sim):
     sim.porosity = float(pk.porosity)
     sim.porosity_uncertainty = float(pk.porosity_uncertainty)
     sim._setup_pressure_drive(sc.flow.gradients[0])
-    sim.fluid_model = FluidModel(shape=sim.shape, tau=units.tau, collision=sc.fluid.collision,
+    sim.fluid_model = sim.make_fluid_model(shape=sim.shape, tau=units.tau, collision=sc.fluid.collision,
                                   magic_lambda=sc.fluid.magic_lambda, precision=sc.fluid.precision,
                                   periodic=(periodic_lat, periodic_lat, False), bc_axis=2, bc_low="pressure",
                                   bc_high="pressure", rho_low=sim.rho_low, rho_high=sim.rho_high,
@@ -105,7 +104,7 @@ def build_sphere_array(sim):
     sim.body_acc_si = acc
     check_lattice_drive(units.acceleration_to_lattice(acc), sc.fluid.precision, "flow.hydraulic_gradient",
                         sc.flow.hydraulic_gradient, body_force=True)
-    sim.fluid_model = FluidModel(shape=sim.shape, tau=units.tau, collision=sc.fluid.collision,
+    sim.fluid_model = sim.make_fluid_model(shape=sim.shape, tau=units.tau, collision=sc.fluid.collision,
                                   magic_lambda=sc.fluid.magic_lambda, precision=sc.fluid.precision,
                                   body_force=(0.0, 0.0, units.acceleration_to_lattice(acc)), psm=not sim._sharp(),
                                   psm_weighting=sc.fluid.psm_weighting, psm_omega=sc.fluid.psm_omega,
@@ -151,7 +150,7 @@ def build_channel(sim):
     check_lattice_drive(bf[ax], sc.fluid.precision, "flow.hydraulic_gradient", sc.flow.hydraulic_gradient,
                         body_force=True)
     sim.body_acc_si = acc * sim.gradient_scale
-    sim.fluid_model = FluidModel(shape=sim.shape, tau=units.tau, collision=sc.fluid.collision,
+    sim.fluid_model = sim.make_fluid_model(shape=sim.shape, tau=units.tau, collision=sc.fluid.collision,
                                   magic_lambda=sc.fluid.magic_lambda, precision=sc.fluid.precision,
                                   periodic=tuple(periodic), body_force=tuple(bf), device=sim.device)
     sim.origin = np.zeros(3)
@@ -174,7 +173,7 @@ def build_settling(sim):
     sim.porosity = float("nan")
     sim.porosity_uncertainty = float("nan")
     sim.planes = None
-    sim.fluid_model = FluidModel(shape=sim.shape, tau=units.tau, collision=sc.fluid.collision,
+    sim.fluid_model = sim.make_fluid_model(shape=sim.shape, tau=units.tau, collision=sc.fluid.collision,
                                   magic_lambda=sc.fluid.magic_lambda, precision=sc.fluid.precision,
                                   periodic=(False, False, False), psm=True,
                                   psm_weighting=sc.fluid.psm_weighting, psm_omega=sc.fluid.psm_omega,
@@ -253,11 +252,11 @@ def build_image(sim):
         "measurement_planes_in_sample": [z_a - buf, z_b - buf], "buffer_cells": buf,
     }
     sim._setup_pressure_drive(sc.flow.gradients[0])
-    sim.fluid_model = FluidModel(shape=sim.shape, tau=units.tau, collision=f.collision, magic_lambda=f.magic_lambda,
+    sim.fluid_model = sim.make_fluid_model(shape=sim.shape, tau=units.tau, collision=f.collision, magic_lambda=f.magic_lambda,
                                  precision=f.precision, periodic=(periodic_lat, periodic_lat, False), bc_axis=2,
                                  bc_low="pressure", bc_high="pressure", rho_low=sim.rho_low, rho_high=sim.rho_high,
                                  solid=solid, storage=sim._storage(), device=sim.device)
-    sim.solid_fraction = solid.astype(np.float32)
+    sim.solid_fraction = sim.local_layers(solid.astype(np.float32))
     sim._init_fluid()
 
 

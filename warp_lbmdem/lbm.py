@@ -430,6 +430,10 @@ class FluidSolver:
         over a list of the fluid cells instead of the whole lattice, so no warp carries threads
         of cells inside grains; default (None): ``FluidSolver.compact_default`` on CUDA, off on
         the CPU (whose slab threads skip solid cells cheaply).
+    owned : (z_lo, z_hi), the z-layers a step updates (default: all).  A block of a lattice split
+        over MPI ranks (:mod:`warp_lbmdem.distributed`) updates its own layers and reads the halo
+        layers around them, which the exchange fills; :meth:`launch_region` then runs a part of a
+        step (the layers next to a neighbour first, the interior while the messages travel).
     """
 
     # off: the frozen default bed at 36 cells/d steps slower over the list than over the lattice
@@ -440,8 +444,13 @@ class FluidSolver:
     # (docs/performance.md, entries 19, 21); kept as an option, bit-identical to the pull
     bounce_slots_default = False
 
-    def __init__(self, model: FluidModel, threads=None, compact=None, bounce_slots=None):
+    def __init__(self, model: FluidModel, threads=None, compact=None, bounce_slots=None, owned=None,
+                 hash_offset=None):
         self.model = model
+        nz_all = model.shape[2]
+        self.owned = (0, nz_all) if owned is None else (int(owned[0]), int(owned[1]))
+        if not 0 <= self.owned[0] < self.owned[1] <= nz_all:
+            raise SceneError(f"owned layers {self.owned} must lie inside the lattice's {nz_all} z-layers")
         self.device = model.device
         mask = model.step_config().mask
         fluid_storage = model.fluid_storage
@@ -452,9 +461,13 @@ class FluidSolver:
         self.bounce_slots = bool(self.bounce_slots_default if bounce_slots is None else bounce_slots) and mask \
             and not fluid_storage and not sharp
         self._token = object()  # marks the states whose bounce slots this solver's steps wrote
+        # hash_offset: the global index of local cell 0 (a block of a split lattice: its fp16 dither is
+        # the whole lattice's); None: one rank's kernel
+        self._hash_offset = hash_offset
         self._kernels = {m: make_step_kernel(dataclasses.replace(model.step_config(macro=m),
                                                                  compact=self.compact and not m,
-                                                                 bounce_slots=self.bounce_slots))
+                                                                 bounce_slots=self.bounce_slots,
+                                                                 global_hash=hash_offset is not None))
                          for m in (False, True)}
         C = model.compute_dtype
         self._V3 = wp.types.vector(3, C)
@@ -471,9 +484,11 @@ class FluidSolver:
         self.threads = max(1, min(int(threads), nz)) if self.device.is_cpu else 1
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         self._recorded = {}
-        # [step, seed of that step's stochastic rounding]: advanced on the device after each fp16
+        # [step, seed of that step's stochastic rounding, the block's first global cell]: advanced on the device after each fp16
         # step, so a captured graph draws fresh dither every replay
-        self._seed = wp.zeros(2, dtype=wp.int32, device=d)
+        self._seed = wp.zeros(3, dtype=wp.int32, device=d)
+        if hash_offset is not None:
+            self._seed.assign(np.array([0, 0, int(hash_offset)], dtype=np.int32))
         self._link_mask = wp.zeros(1, dtype=wp.uint32, device=d)
         self._active = wp.zeros(1, dtype=wp.int32, device=d)
         self._row_words = wp.zeros(1, dtype=wp.uint64, device=d)
@@ -543,8 +558,8 @@ class FluidSolver:
     def steps_done(self, value):
         """Set the step counter (a resumed run), and with it the fp16 dither seed."""
         self._steps = int(value)
-        self._seed.assign(wp.array(np.array([self._steps, _step_seed(self._steps)], dtype=np.int32),
-                                   dtype=wp.int32, device="cpu"))
+        self._seed.assign(wp.array(np.array([self._steps, _step_seed(self._steps), self._hash_offset or 0],
+                                            dtype=np.int32), dtype=wp.int32, device="cpu"))
 
     def _inputs(self, state_in, state_out, macro, psm, cell0):
         m = self.model
@@ -617,7 +632,26 @@ class FluidSolver:
         C = self.model.compute_dtype
         return [self._V3(*v) if isinstance(v, tuple) else C(v) for v in scalars]
 
-    def _launches(self, state_in, state_out, macro, psm):
+    def _layer_start(self, z):
+        """The first thread index (lattice cell, or fluid-storage column) of z-layer ``z``."""
+        nx, ny, _ = self.model.shape
+        if self.model.fluid_storage:
+            return int(np.searchsorted(self.model.layout.cells_numpy, z * nx * ny))
+        return z * nx * ny
+
+    def _region_ranges(self, region):
+        """(first thread, count) of each launch of a step over the owned layers (``region`` None) or
+        over the given z-ranges ((z_a, z_b), ...): equal parts for the slab threads."""
+        spans = [self.owned] if region is None else list(region)
+        ranges = []
+        for za, zb in spans:
+            a, b = self._layer_start(za), self._layer_start(zb)
+            parts = self.threads if (zb - za) > 1 or len(spans) == 1 else 1
+            bounds = np.linspace(a, b, parts + 1).astype(int)
+            ranges += [(int(s), int(e - s)) for s, e in zip(bounds[:-1], bounds[1:]) if e > s]
+        return ranges
+
+    def _launches(self, state_in, state_out, macro, psm, region=None):
         """Recorded launches (one per slab) for this buffer pair, built once and reused.
 
         Re-packing 24 kernel arguments costs ~170 µs a launch on the CPU; a recorded launch
@@ -626,13 +660,16 @@ class FluidSolver:
         """
         m = self.model
         key = (id(state_in.f), id(state_out.f), id(state_out.rho), id(state_out.u), bool(macro), id(psm),
-               id(m.flags))
+               id(m.flags), region)
         entry = self._recorded.get(key)
         scalars = self._scalars()
         if entry is None:
             kernel = self._kernels[bool(macro)]
             nx, ny, nz = m.shape
-            if m.fluid_storage:
+            if region is not None or self.owned != (0, nz):
+                # a block of a split lattice: its own layers (or a part of them), in slabs
+                ranges = self._region_ranges(region)
+            elif m.fluid_storage:
                 # thread r: column r (the r-th fluid cell); on the CPU, equal slabs of columns
                 bounds = np.linspace(0, self._n_active, self.threads + 1).astype(int)
                 ranges = [(int(a), int(b - a)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
@@ -659,18 +696,36 @@ class FluidSolver:
         m = self.model
         if m.psm and psm is None:
             raise ValueError("this fluid model has partially saturated cells: pass psm=")
-        p = psm if psm is not None else self._no_psm
         self.ensure_bounce_slots(state_in)
-        launches = self._launches(state_in, state_out, macro, p)
+        self.launch_region(state_in, state_out, macro, psm)
+        self.finish_step(state_out)
+
+    def launch_region(self, state_in: FluidState, state_out: FluidState, macro=False, psm: PsmCoupling = None,
+                      region=None, wait=True):
+        """The launches of one step over the owned layers (``region`` None) or the z-ranges given, without
+        the step's books (:meth:`finish_step` ends the step).  wait=False: on the CPU's slab threads,
+        return the futures (the caller waits on them, e.g. while MPI messages travel)."""
+        m = self.model
+        if m.psm and psm is None:
+            raise ValueError("this fluid model has partially saturated cells: pass psm=")
+        p = psm if psm is not None else self._no_psm
+        launches = self._launches(state_in, state_out, macro, p, None if region is None else tuple(region))
         if m.fluid_storage:
             self._cell_eps(p)  # re-gathered if the coupling refilled ε since the launches were recorded
-        if self._pool is None or len(launches) == 1 or self.device.is_capturing:
+        if self._pool is None or (len(launches) == 1 and wait) or self.device.is_capturing:
             for launch in launches:  # a capture records the launches of its own thread only
                 launch.launch()
-        else:
-            futures = [self._pool.submit(launch.launch) for launch in launches]
-            for fu in futures:
-                fu.result()
+            return []
+        futures = [self._pool.submit(launch.launch) for launch in launches]
+        if not wait:
+            return futures
+        for fu in futures:
+            fu.result()
+        return []
+
+    def finish_step(self, state_out: FluidState):
+        """The books of a step whose launches ran (the fp16 dither seed, the step counter)."""
+        m = self.model
         if m.precision == "fp16":
             if self._advance is None:
                 self._advance = wp.launch(reduce.advance_seed, dim=1, inputs=[self._seed], device=self.device,

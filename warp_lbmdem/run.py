@@ -264,18 +264,15 @@ def _finished_state(sim):
 def _velocity_slice(sim):
     """Velocity (m/s) on the mid-plane y = const, at the scene's physical gradient: a frozen bed
     whose lattice ran at a scaled-down head (Darcy: u ∝ i) is shown scaled back up."""
-    vel = sim.fluid_state.velocity_numpy()  # (nz, ny, nx, 3)
-    ny = vel.shape[1]
-    j = ny // 2
-    v = vel[:, j, :, :] * (sim.units.velocity_scale / getattr(sim, "gradient_scale", 1.0))  # (nz, nx, 3) m/s
-    sf = getattr(sim, "solid_fraction", None)
-    eps = sf[:, j, :] if sf is not None else np.zeros(v.shape[:2])
+    j = sim.shape[1] // 2
+    vel, eps = sim.gathered_slice_y(j)  # (nz, nx, 3), (nz, nx); the whole lattice's on several ranks
+    v = vel * (sim.units.velocity_scale / getattr(sim, "gradient_scale", 1.0))  # m/s
     return j, v, eps
 
 
 def _grain_circles(sim, j):
     """Grains cut by the slice y = (j + 0.5) dx: circles (x, z, r) in m."""
-    if sim.psm is None:
+    if not sim.has_grains:
         return []
     y = sim.origin[1] + (j + 0.5) * sim.units.dx
     out = []
@@ -407,7 +404,7 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
 
         def write_frame(s):
             tc = s.step_count / rp.check_interval
-            if sim.psm is not None:
+            if sim.has_grains:
                 moving = getattr(s, "moving", False)
                 vel = s.dem_state.velocity.numpy() if moving else np.zeros_like(s.grain_positions)
                 pos = s.dem_state.position.numpy() if moving else s.grain_positions

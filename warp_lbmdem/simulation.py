@@ -95,10 +95,21 @@ class Simulation:
     image : scene.kind = "image": a numpy array (segmented by image.solid_labels, axes image.axis_order)
         or a :class:`warp_lbmdem.image.ImageSample` instead of image.file.
     flow_axis : scene.kind = "image": run along this axis (0, 1, 2) instead of domain.flow_axis (the tensor's runs).
+    comm : an MPI communicator of several ranks to split the lattice over (z-slabs,
+        :mod:`warp_lbmdem.distributed`), "auto" (default: MPI.COMM_WORLD when the process was started
+        as one of several ranks, e.g. ``mpiexec -n 2``) or None (one rank).  On N ranks every rank builds
+        its block; the measurements are reduced over the ranks, so every rank holds the same results.
     """
 
-    def __init__(self, scene, device=None, packing=None, log=None, initial_fields=None, image=None, flow_axis=None):
+    def __init__(self, scene, device=None, packing=None, log=None, initial_fields=None, image=None, flow_axis=None,
+                 comm="auto"):
         self.scene = scene
+        if comm == "auto":
+            from .distributed import world
+
+            comm = world()
+        self.comm = comm if comm is not None and comm.Get_size() > 1 else None
+        self.slab = None  # the rank's block (distributed.Slab) on several ranks
         self.device = wp.get_device(device)
         self.log = log or (lambda msg: None)
         self.step_count = 0
@@ -136,11 +147,12 @@ class Simulation:
         lattice's driving density difference, on this lattice's cell centres."""
         m = self.fluid_model
         drive, drive_si = self._drive()
-        rho = self.fluid_state.rho_numpy().astype(np.float64)
-        u = self.fluid_state.velocity_numpy().astype(np.float64)
+        rho, u, sf = self.gathered_fields()  # the whole lattice's (gathered on several ranks)
+        rho, u = rho.astype(np.float64), u.astype(np.float64)
+        periodic = tuple(m.periodic) if self.slab is None else tuple(self.global_periodic)
         return {"drho_per_drive": (rho - 1.0) / drive, "u_per_drive_m_s": u * self.units.velocity_scale / drive_si,
-                "fluid": 1.0 - np.asarray(self.solid_fraction, dtype=np.float64), "origin": np.asarray(self.origin),
-                "dx": float(self.units.dx), "periodic": tuple(m.periodic)}
+                "fluid": 1.0 - np.asarray(sf, dtype=np.float64), "origin": np.asarray(self.origin),
+                "dx": float(self.units.dx), "periodic": periodic}
 
     def _drive(self):
         """The lattice's drive: (face density difference, its pressure difference in Pa), or for a
@@ -158,8 +170,11 @@ class Simulation:
 
         m = self.fluid_model
         drive, drive_si = self._drive()
+        origin = np.asarray(self.origin, dtype=np.float64).copy()
+        if self.slab is not None:  # this rank's block (+ halos) of the lattice
+            origin[2] += self.slab.offset * float(self.units.dx)
         args = dict(origin_coarse=fields["origin"], dx_coarse=fields["dx"], shape_fine=m.shape,
-                    origin_fine=np.asarray(self.origin), dx_fine=float(self.units.dx), periodic=fields["periodic"],
+                    origin_fine=origin, dx_fine=float(self.units.dx), periodic=fields["periodic"],
                     weight=fields["fluid"])
         drho = prolong_field(fields["drho_per_drive"], **args) * drive
         u = prolong_field(fields["u_per_drive_m_s"], **args) * (drive_si / self.units.velocity_scale)
@@ -289,9 +304,101 @@ class Simulation:
 
     def _init_fluid(self):
         m = self.fluid_model
-        self.fluid_solver = FluidSolver(m)
+        if self.slab is not None:
+            from .distributed import DistributedFluidSolver
+
+            self.fluid_solver = DistributedFluidSolver(m, self.slab, self.comm)
+            self.log(f"rank {self.slab.rank} of {self.slab.size}: z-layers [{self.slab.z0}, {self.slab.z1}) of "
+                     f"{self.shape[2]}, halo exchange through {self.fluid_solver.exchange.path} buffers")
+        else:
+            self.fluid_solver = FluidSolver(m)
         self.fluid_state = m.state()
         self._spare = m.state()
+
+    # ------------------------------------------------------------------ several MPI ranks
+    def make_fluid_model(self, **kw):
+        """The builders' FluidModel: the whole lattice on one rank; on several ranks (``comm``) this rank's
+        block of z-layers with its halos (:class:`warp_lbmdem.distributed.Slab`), after refusing what does
+        not run on several ranks."""
+        if self.comm is None:
+            return FluidModel(**kw)
+        from .distributed import Slab
+
+        sc = self.scene
+        n = self.comm.Get_size()
+        why = None
+        if not self.frozen or kw.get("moving_solids"):
+            why = "moving grains (scene.kind settling_sphere, fluidization, or particles.frozen = false)"
+        elif kw.get("psm"):
+            why = "fluid.solid_boundary = 'psm' (the default 'interpolated' and 'bounce_back' run on several ranks)"
+        elif sc.fluid.solid_boundary == "interpolated" and sc.fluid.interpolation == "quadratic" and \
+                sc.kind in ("permeability", "sphere_array"):
+            why = ("fluid.interpolation = 'quadratic' (it reads two layers into the neighbour block; 'cli' (default) "
+                   "and 'linear' read one)")
+        if why:
+            raise SceneError(f"this run was started on {n} MPI ranks, but {why} runs on one rank only: run it without "
+                             f"mpiexec (or -n 1)")
+        periodic = tuple(kw.get("periodic", (True, True, True)))
+        self.global_periodic = periodic
+        self.slab = Slab(kw["shape"][2], n, self.comm.Get_rank(), periodic_z=periodic[2])
+        return FluidModel(**self.slab.model_kwargs(kw))
+
+    def local_layers(self, field):
+        """This rank's layers (owned + halos) of a whole-lattice (nz, ...) field (the field itself on one rank)."""
+        return field if self.slab is None else self.slab.local_slice(field)
+
+    def _plane_profiles(self):
+        """Per z-plane sums of the last macro step over the whole lattice (reduced over the ranks): pore
+        weight, ρ·weight, ρ, the three flux components ρ u weight; and the largest |u|.  The measurements
+        take their planes from these, so one rank and N ranks compute k by the same arithmetic."""
+        rho = self.fluid_state.rho_numpy()
+        vel = self.fluid_state.velocity_numpy()
+        eps = self.solid_fraction if getattr(self, "solid_fraction", None) is not None else np.zeros_like(rho)
+        fluid_w = 1.0 - eps
+        nz = self.shape[2]
+        a, b = (0, nz) if self.slab is None else self.slab.owned_local
+        z0 = 0 if self.slab is None else self.slab.z0
+        prof = {k: np.zeros(nz) for k in ("w", "rho_w", "rho")}
+        prof["flux"] = np.zeros((nz, 3))
+        for zl in range(a, b):
+            z = z0 + zl - a
+            w, r, v = fluid_w[zl], rho[zl], vel[zl]
+            prof["w"][z] = np.sum(w)
+            prof["rho_w"][z] = np.sum(r * w)
+            prof["rho"][z] = np.sum(r)
+            for c in range(3):
+                prof["flux"][z, c] = np.sum(r * v[..., c] * w)
+        own = vel[a:b]
+        prof["u_max"] = np.array([float(np.max(np.linalg.norm(own, axis=-1))) if own.size else 0.0])
+        if self.comm is not None:
+            from .distributed import plane_sum_allreduce
+
+            prof = plane_sum_allreduce(self.comm, prof)
+        return prof
+
+    def gathered_slice_y(self, j):
+        """Velocity (lattice units, (nz, nx, 3)) and solid fraction ((nz, nx)) of the plane y = j over the whole
+        lattice: on several ranks each rank's owned layers, gathered on every rank."""
+        vel = self.fluid_state.velocity_numpy()[:, j, :, :]
+        sf = getattr(self, "solid_fraction", None)
+        eps = sf[:, j, :] if sf is not None else np.zeros(vel.shape[:2])
+        if self.slab is None:
+            return vel, eps
+        a, b = self.slab.owned_local
+        parts = self.comm.allgather((np.ascontiguousarray(vel[a:b]), np.ascontiguousarray(eps[a:b])))
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+    def gathered_fields(self):
+        """(ρ, u, solid fraction) of the whole lattice (nz, ny, nx[, 3]), gathered on every rank on several ranks."""
+        rho = self.fluid_state.rho_numpy()
+        vel = self.fluid_state.velocity_numpy()
+        sf = np.asarray(self.solid_fraction if getattr(self, "solid_fraction", None) is not None
+                        else np.zeros_like(rho), dtype=np.float64)
+        if self.slab is None:
+            return rho, vel, sf
+        a, b = self.slab.owned_local
+        parts = self.comm.allgather((rho[a:b], vel[a:b], sf[a:b]))
+        return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
 
     def _init_grains(self, pos, radii, moving, box=None, walls=None):
         m = self.fluid_model
@@ -301,6 +408,10 @@ class Simulation:
         self.grain_radii = np.asarray(radii, dtype=np.float64)
         self._warn_under_resolved()
         sharp = self._sharp() and not moving
+        if sharp and self.slab is not None:
+            self._init_block_links(n)
+            self.moving = False
+            return
         # (a sharp boundary's fluid model has no partially saturated cells: the grains' lattice
         # geometry is kept on a model of its own)
         geo = FluidModel(shape=m.shape, periodic=m.periodic, psm=True, fixed_grains=True, device=d) if sharp else m
@@ -333,6 +444,41 @@ class Simulation:
         self.moving = bool(moving)
         if moving:
             self._init_dem(box, walls)
+
+    def _init_block_links(self, n):
+        """Several ranks, frozen grains with a sharp boundary: the grains near this rank's block (+ halos),
+        in the whole lattice's units (the one-rank conversion kernels), give the block's solid nodes and
+        cut links (``sphere_links(block=...)``): bit for bit the whole lattice's there."""
+        from .kernels.solid_links import LINK_REACH
+        from .solid_links import sphere_links
+
+        m, d, sl = self.fluid_model, self.device, self.slab
+        pos = wp.array(self.grain_positions.astype(np.float32), dtype=wp.vec3, device=d)
+        zeros = wp.zeros(max(n, 1), dtype=wp.vec3, device=d)
+        rad = wp.array(self.grain_radii.astype(np.float32), dtype=float, device=d)
+        pos_lu = wp.zeros(max(n, 1), dtype=wp.vec3, device=d)
+        vel_lu, om_lu = wp.zeros_like(pos_lu), wp.zeros_like(pos_lu)
+        rad_lu = wp.zeros(max(n, 1), dtype=float, device=d)
+        wp.launch(vk.particles_to_lattice, dim=n, inputs=[pos, zeros, zeros, rad, wp.vec3(*[float(o) for o in self.origin]),
+                                                          1.0 / self.units.dx, self.units.dt],
+                  outputs=[pos_lu, vel_lu, om_lu, rad_lu], device=d)
+        nx, ny, nz = self.shape
+        gp = [int(bool(p)) for p in self.global_periodic]
+        wp.launch(vk.wrap_periodic_positions, dim=n, inputs=[nx, ny, nz, *gp], outputs=[pos_lu], device=d)
+        c, r = pos_lu.numpy()[:n], rad_lu.numpy()[:n]
+        near = sl.grains_near(c, r, LINK_REACH + 1.0)
+        links = sphere_links(self.shape, self.global_periodic, c[near], r[near], device=d, block=sl.block)
+        sb = self.scene.fluid.solid_boundary
+        m.set_solid_links(links, self.scene.fluid.interpolation if sb == "interpolated" else "none")
+        self.solid_links = links
+        self.solid_fraction = links.solid.astype(np.float32)
+        self.grains_in_block = int(near.size)
+        self.link_rules = None
+
+    @property
+    def has_grains(self) -> bool:
+        """The scene has grains (drawn in the USD and the velocity slice)."""
+        return self.psm is not None or (self.slab is not None and getattr(self, "solid_links", None) is not None)
 
     def _warn_under_resolved(self, min_cells=3.0):
         """Warn when the smallest grain spans fewer than ``min_cells`` lattice cells.
@@ -613,16 +759,15 @@ class Simulation:
                     "hydraulic_gradient": float("nan"), "k_m_s": float("nan"), "mach": ma,
                     "settling_velocity_m_s": w, "height_m": float(self.dem_state.position.numpy()[0][2]),
                     "primary": w}
-        rho = self.fluid_state.rho_numpy()
-        vel = self.fluid_state.velocity_numpy()
-        eps = self.solid_fraction if getattr(self, "solid_fraction", None) is not None else np.zeros_like(rho)
-        fluid_w = 1.0 - eps
+        prof = self._plane_profiles()
+        nx, ny, nz = self.shape
+        ma = float(prof["u_max"][0]) * math.sqrt(3.0)
         if self.planes is not None:
             z_a, z_b = self.planes
+
             # plane-averaged density of the pore fluid → pressure (p = ρ/3)
             def plane_rho(z):
-                w = fluid_w[z]
-                return float(np.sum(rho[z] * w) / max(np.sum(w), 1e-30))
+                return float(prof["rho_w"][z] / max(prof["w"][z], 1e-30))
 
             if self.scene.kind == "image":
                 # the slope of a line fitted to the pore pressure of every plane from z_a to z_b: two planes
@@ -635,23 +780,22 @@ class Simulation:
                 drho = plane_rho(z_a) - plane_rho(z_b)
             dp = u.pressure_to_physical(drho / 3.0)
             dl = (z_b - z_a) * u.dx
-            flux = (rho * vel[..., 2] * fluid_w)[z_a:z_b + 1]
-            rho_m = float(np.mean(rho[z_a:z_b + 1]))
-            vd_lu = float(np.mean(flux.sum(axis=(1, 2)) / (rho.shape[1] * rho.shape[2]))) / rho_m
+            span = slice(z_a, z_b + 1)
+            rho_m = float(np.sum(prof["rho"][span]) / ((z_b - z_a + 1) * nx * ny))
+            vd_lu = float(np.mean(prof["flux"][span, 2] / (nx * ny))) / rho_m
             vd = u.velocity_to_physical(vd_lu)
             i = dp / (u.rho * G * dl)
             k = vd / i if i != 0 else float("nan")
-            ma = float(np.max(np.linalg.norm(vel, axis=-1))) * math.sqrt(3.0)
             return {"discharge_velocity_m_s": vd, "pressure_drop_pa": dp, "hydraulic_gradient": i, "k_m_s": k,
                     "mach": ma}
         # body-force driven: superficial velocity over the whole box, i = g_body / g
         ax = 2 if self.scene.kind == "sphere_array" else self.scene.domain.flow_axis_index
-        rho_m = float(np.mean(rho))
-        vd_lu = float(np.sum(rho * vel[..., ax] * fluid_w) / rho.size) / rho_m
+        n_cells = nx * ny * nz
+        rho_m = float(np.sum(prof["rho"]) / n_cells)
+        vd_lu = float(np.sum(prof["flux"][:, ax]) / n_cells) / rho_m
         vd = u.velocity_to_physical(vd_lu)
         i = self.body_acc_si / G
         k = vd / i
-        ma = float(np.max(np.linalg.norm(vel, axis=-1))) * math.sqrt(3.0)
         return {"discharge_velocity_m_s": vd, "pressure_drop_pa": float("nan"), "hydraulic_gradient": i,
                 "k_m_s": k, "mach": ma}
 
@@ -659,12 +803,12 @@ class Simulation:
         """Mean superficial velocity (m/s) between the measurement planes, as the 3 components of the image's
         original axes (x, y, z), at the lattice's drive (the tensor's columns)."""
         z_a, z_b = self.planes
-        rho = self.fluid_state.rho_numpy()
-        vel = self.fluid_state.velocity_numpy()
-        fluid = 1.0 - self.solid_fraction
-        sl = slice(z_a, z_b + 1)
-        rho_m = float(np.mean(rho[sl]))
-        lat = [float(np.mean(rho[sl] * vel[sl][..., c] * fluid[sl])) / rho_m for c in range(3)]
+        prof = self._plane_profiles()
+        nx, ny, _ = self.shape
+        span = slice(z_a, z_b + 1)
+        n = (z_b - z_a + 1) * nx * ny
+        rho_m = float(np.sum(prof["rho"][span]) / n)
+        lat = [float(np.sum(prof["flux"][span, c]) / n) / rho_m for c in range(3)]
         out = [0.0, 0.0, 0.0]
         for c, a in enumerate(self.lattice_axes):
             out[a] = self.units.velocity_to_physical(lat[c])

@@ -93,15 +93,20 @@ def _links_from_mask(link_mask):
     return cell.astype(np.int64), (k + 1).astype(np.int64), base, counts
 
 
-def sphere_links(shape, periodic, centres, radii, device=None) -> SolidLinks:
+def sphere_links(shape, periodic, centres, radii, device=None, block=None) -> SolidLinks:
     """Solid nodes and cut links of spheres (centres (n, 3), radii (n,), lattice units: cell i spans
-    [i, i + 1] on each axis) on a lattice of ``shape`` = (nx, ny, nz); periodic axes wrap."""
+    [i, i + 1] on each axis) on a lattice of ``shape`` = (nx, ny, nz); periodic axes wrap.
+
+    block : (z_off, nz_block), the links of the block of nz_block z-layers from layer z_off only (a
+        rank's layers and halos, :mod:`warp_lbmdem.distributed`; wrapping on a periodic z), with the
+        block's z closed: the same solid nodes and wall distances as the whole lattice's there."""
     nx, ny, nz = (int(n) for n in shape)
     px, py, pz = (int(bool(p)) for p in periodic)
+    z_off, nzb = (0, nz) if block is None else (int(block[0]), int(block[1]))
     device = wp.get_device(device)
     centres = np.asarray(centres, dtype=np.float32).reshape(-1, 3)
     radii = np.asarray(radii, dtype=np.float32).reshape(-1)
-    n_cells = nx * ny * nz
+    n_cells = nx * ny * nzb
     flags = wp.zeros(n_cells, dtype=wp.uint8, device=device)
     pos = wp.array(centres, dtype=wp.vec3, device=device)
     rad = wp.array(radii, dtype=float, device=device)
@@ -109,8 +114,12 @@ def sphere_links(shape, periodic, centres, radii, device=None) -> SolidLinks:
     dims = [nx, ny, nz, px, py, pz]
     if radii.size:
         span = box_span(r_max)
-        wp.launch(ks.mark_centres_inside, dim=(radii.size, span**3), inputs=[pos, rad, *dims, span],
+        wp.launch(ks.mark_centres_inside, dim=(radii.size, span**3), inputs=[pos, rad, *dims, span, z_off, nzb],
                   outputs=[flags], device=device)
+    if block is not None:  # the block's own lattice from here on: z closed at its ends
+        nz, pz = nzb, 0
+        dims = [nx, ny, nz, px, py, pz]
+    gdims = [nx, ny, int(shape[2]), px, py, int(bool(periodic[2]))]
     offsets = wp.array([wp.vec3i(*[-e for e in E[q]]) for q in range(Q)], dtype=wp.vec3i, device=device)
     lm = wp.zeros(n_cells, dtype=wp.uint32, device=device)
     wp.launch(build_link_mask, dim=(nz, ny, nx), inputs=[flags, *dims, offsets], outputs=[lm], device=device)
@@ -120,7 +129,7 @@ def sphere_links(shape, periodic, centres, radii, device=None) -> SolidLinks:
     if cell.size and radii.size:
         span = box_span(r_max + ks.LINK_REACH)
         wp.launch(ks.cut_link_distances, dim=(radii.size, span**3),
-                  inputs=[pos, rad, *dims, span, lm, wp.array(base.astype(np.int32), dtype=wp.int32, device=device),
+                  inputs=[pos, rad, *gdims, span, z_off, nzb, lm, wp.array(base.astype(np.int32), dtype=wp.int32, device=device),
                           offsets], outputs=[q_wall], device=device)
     qw = q_wall.numpy()[:cell.size].astype(np.float32)
     # a link always enters the grain that holds its solid node; rounding at a node on the surface
