@@ -60,6 +60,9 @@ class _EchoRows(list):
 def _cmd_bench(args):
     from . import bench
 
+    from .distributed import rank_device, world
+
+    args.device = rank_device(world(), args.device)  # several ranks: rank r on cuda:(r mod GPUs) for "cuda"
     what = args.what
     rows = _EchoRows() if what == "all" else []
     cuda, n = _sizes(args)
@@ -67,7 +70,7 @@ def _cmd_bench(args):
         precisions = [args.precision] if what == "lbm" else ["fp32", "fp16", "fp64"]
         for p in precisions:
             rows.append(bench.bench_lbm(size=n["size"], steps=n["steps"], collision=args.collision, precision=p,
-                                        device=args.device, threads=args.threads))
+                                        device=args.device, threads=args.threads, weak=args.weak))
     if what in ("dem", "all"):
         from .bench.dem import bench_dem
 
@@ -82,6 +85,11 @@ def _cmd_bench(args):
         cpd = args.fluid_cells_per_diameter if args.fluid_cells_per_diameter else (9 if cuda else 6)
         rows.append(bench.bench_fluidization(grains=grains, cells_per_diameter=cpd, steps=n["steps"],
                                              device=args.device))
+    from .distributed import world
+
+    comm = world()
+    if comm is not None and comm.Get_rank() != 0:
+        return EXIT_OK  # rank 0 prints the rows (the times are the slowest rank's)
     if args.json:
         print(json.dumps(rows if len(rows) > 1 else rows[0], indent=2, default=float))
     else:
@@ -169,6 +177,9 @@ def build_parser():
     s.add_argument("--fluid-cells-per-diameter", type=int, default=None,
                    help="fluidization: lattice resolution of d50 (default 9 on CUDA, 6 on the CPU)")
     s.add_argument("--threads", type=int, default=None, help="CPU slab threads (default: one per core)")
+    s.add_argument("--weak", action="store_true",
+                   help="lbm under mpiexec -n N: a size x size x (size N) box, a size³ block a rank (weak scaling); "
+                        "default: the size³ box split over the ranks (strong scaling)")
     s.add_argument("--device", default=None)
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_cmd_bench)
@@ -191,29 +202,72 @@ def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
     init_warp(getattr(args, "device", None))
+    from .distributed import world
+
+    try:
+        comm = world()
+    except SceneError as e:  # several ranks started without mpi4py
+        print(f"lbmdem: error: {e}", file=sys.stderr)
+        return EXIT_INPUT
+    if comm is None:
+        return _main(args)
+    # several MPI ranks: an error is printed once (rank 0 at once, another rank after a pause in which rank 0's
+    # abort, if it has the same error, ends it) and every rank stops with its exit code (MPI_Abort: a rank
+    # waiting in a collective would wait forever)
+    code = _main(args, quiet=comm.Get_rank() != 0)
+    if code != EXIT_OK:
+        comm.Abort(code)
+    return code
+
+
+class _RankErr:
+    """stderr of a rank other than 0: its error line waits a moment (rank 0's abort may end it first)."""
+
+    def __init__(self, rank):
+        self.rank = rank
+        self.waited = False
+
+    def write(self, text):
+        import time
+
+        if not self.waited:
+            time.sleep(2.0)
+            self.waited = True
+        sys.__stderr__.write(f"[rank {self.rank}] {text}" if text.strip() else text)
+
+    def flush(self):
+        sys.__stderr__.flush()
+
+
+def _main(args, quiet=False):
+    err = sys.stderr
+    if quiet:
+        from .distributed import world
+
+        err = _RankErr(world().Get_rank())
     try:
         _check_device(getattr(args, "device", None))
         return args.func(args)
     except SceneError as e:
         if args.debug:
             raise
-        print(f"lbmdem: error: {e}", file=sys.stderr)
+        print(f"lbmdem: error: {e}", file=err)
         return EXIT_INPUT
     except StabilityError as e:
         if args.debug:
             raise
-        print(f"lbmdem: numerical instability: {e}\nlbmdem: to make it stable: {e.remedy()}", file=sys.stderr)
+        print(f"lbmdem: numerical instability: {e}\nlbmdem: to make it stable: {e.remedy()}", file=err)
         return EXIT_UNSTABLE
     except LbmDemError as e:
         if args.debug:
             raise
-        print(f"lbmdem: error: {e}", file=sys.stderr)
+        print(f"lbmdem: error: {e}", file=err)
         return EXIT_OTHER
     except KeyboardInterrupt:
         # on its own line (a progress bar may hold the current one)
         print("\nlbmdem: interrupted; `lbmdem run ... --resume` with the same --out continues from the last "
               "checkpoint (run.checkpoint_interval)" if args.command == "run" else "\nlbmdem: interrupted",
-              file=sys.stderr)
+              file=err)
         return EXIT_OTHER
     except OSError as e:  # the disk or the folder failed under a run (full, turned read-only, removed)
         if args.debug:
@@ -221,13 +275,13 @@ def main(argv=None):
         where = f" '{e.filename}'" if e.filename else ""
         print(f"lbmdem: error: cannot read or write{where}: {e.strerror or e}. Files written before stay as they "
               f"are (each is written whole or not at all); a run can continue with --resume once the folder is "
-              f"writable", file=sys.stderr)
+              f"writable", file=err)
         return EXIT_OTHER
     except Exception as e:  # a defect of this program: say so, without a traceback unless --debug
         if args.debug:
             raise
         print(f"lbmdem: internal error: {type(e).__name__}: {e} (please report it; --debug shows the traceback)",
-              file=sys.stderr)
+              file=err)
         return EXIT_OTHER
 
 

@@ -2,8 +2,27 @@
 
 
 def _cmd_run(args):
+    from .distributed import world
+
+    comm = world()  # several ranks (mpiexec -n N): the lattice is split over them
+    if comm is None:
+        return _run(args, None)
+    from .distributed import rank_device
+
+    args.device = rank_device(comm, args.device)
+    if args.resume:
+        from .errors import SceneError
+
+        raise SceneError(f"--resume: a run on {comm.Get_size()} MPI ranks writes no checkpoints (they are written on one "
+                         f"rank only); run it again, or resume a one-rank run without mpiexec")
+    if comm.Get_rank() != 0:
+        args.quiet = True  # rank 0 prints and writes the run folder the user reads
+    return _run(args, comm)
+
+
+def _run(args, comm):
+    from .distributed import rank_out_dir, remove_scratch
     from .output import output_folder
-    from .run import run_scene
     from .scene import load_scene, parse_set
 
     overrides = parse_set(args.set or [])
@@ -23,16 +42,28 @@ def _cmd_run(args):
         print(plan.report())
         plan.check()
         return 0
-    out = output_folder(args.out, scene.name)
+    out = rank_out_dir(comm, output_folder(args.out, scene.name))
+    try:
+        return _run_scene_kind(args, scene, out, comm)
+    finally:
+        remove_scratch(comm, out)
+
+
+def _run_scene_kind(args, scene, out, comm):
+    from .run import run_scene
+
     say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
+    if comm is not None:
+        say(f"{comm.Get_size()} MPI ranks: the lattice split in z-slabs (rank 0 writes the run folder)")
+    echo = print if not (comm is not None and comm.Get_rank() != 0) else (lambda *a, **k: None)
     say(f"scene {scene.name} ({scene.kind}) → {out}")
     if scene.particles.seeds is not None:
         from .ladder import run_samples, samples_line
 
         results, folder = run_samples(scene, out, device=args.device, resume=args.resume, overwrite=args.overwrite,
                                       progress=not args.quiet, log=say)
-        print(samples_line(results.extra["samples"]))
-        print(f"porosity = {results.porosity:.4f} ± {results.porosity_uncertainty:.4f} between the packings   "
+        echo(samples_line(results.extra["samples"]))
+        echo(f"porosity = {results.porosity:.4f} ± {results.porosity_uncertainty:.4f} between the packings   "
               f"({results.wall_time_s:.1f} s on {results.device})")
         say(f"results: {folder / 'results.json'}")
         return 0
@@ -42,28 +73,28 @@ def _cmd_run(args):
         results, folder = run_ladder(scene, out, device=args.device, resume=args.resume, overwrite=args.overwrite,
                                      progress=not args.quiet, log=say)
         lad = results.extra["ladder"]
-        print(uncertainty_line(lad))
-        print(f"porosity = {results.porosity:.4f}   Re = {results.reynolds:.3g}   ({results.wall_time_s:.1f} s on "
+        echo(uncertainty_line(lad))
+        echo(f"porosity = {results.porosity:.4f}   Re = {results.reynolds:.3g}   ({results.wall_time_s:.1f} s on "
               f"{results.device})")
         say(f"results: {folder / 'results.json'}")
         return 0
     results, folder = run_scene(scene, out, device=args.device, resume=args.resume, overwrite=args.overwrite,
                                 progress=not args.quiet, log=say)
     if results.kind in ("permeability", "fluidization", "sphere_array", "poiseuille", "image"):
-        print(f"k = {results.k_m_s:.4g} m/s   K = {results.K_m2:.4g} m²   porosity = {results.porosity:.4f}"
+        echo(f"k = {results.k_m_s:.4g} m/s   K = {results.K_m2:.4g} m²   porosity = {results.porosity:.4f}"
               f"   Re = {results.reynolds:.3g}   Ma = {results.mach:.3g}   steps = {results.steps}"
               f"   converged = {results.converged}   ({results.wall_time_s:.1f} s on {results.device})")
         if results.extra.get("discretisation"):
             from .ladder import single_level_line
 
-            print(single_level_line(results))
+            echo(single_level_line(results))
     elif results.kind == "settling_sphere":
         ex = results.extra
-        print(f"terminal velocity = {ex.get('terminal_velocity_m_s', float('nan')):.4g} m/s   reference = "
+        echo(f"terminal velocity = {ex.get('terminal_velocity_m_s', float('nan')):.4g} m/s   reference = "
               f"{ex.get('reference_velocity_m_s', float('nan')):.4g} m/s   Re = {results.reynolds:.3g}"
               f"   ({results.wall_time_s:.1f} s on {results.device})")
     else:
-        print(f"porosity = {results.porosity:.4f} ± {results.porosity_uncertainty:.4f}"
+        echo(f"porosity = {results.porosity:.4f} ± {results.porosity_uncertainty:.4f}"
               f"   ({results.wall_time_s:.1f} s on {results.device})")
     say(f"results: {folder / 'results.json'}")
     return 0

@@ -407,3 +407,48 @@ def comm_ratio(nx, ny, nz_block, precision, faces=2):
     halo = faces * 2 * 5 * nx * ny * item
     step = 2 * Q * item * nx * ny * nz_block
     return halo / step if step else math.inf
+
+
+def local_rank(comm) -> int:
+    """This rank's index among the ranks of its host (the launcher's variable, else the world rank)."""
+    for var in ("MPI_LOCALRANKID", "OMPI_COMM_WORLD_LOCAL_RANK", "PMIX_LOCAL_RANK", "SLURM_LOCALID"):
+        v = os.environ.get(var)
+        if v and v.strip().isdigit():
+            return int(v)
+    return comm.Get_rank() if comm is not None else 0
+
+
+def rank_device(comm, device):
+    """The device of this rank: ``cuda`` (or no --device on a machine with GPUs) maps rank r to
+    cuda:(local rank mod local GPU count); a device named with its index, or ``cpu``, is every rank's."""
+    if comm is None:
+        return device
+    name = None if device is None else str(device)
+    if name in (None, "cuda"):
+        n = wp.get_cuda_device_count()
+        if n == 0:
+            if name == "cuda":
+                raise SceneError("--device cuda: this machine has no CUDA device")
+            return "cpu"
+        return f"cuda:{local_rank(comm) % n}"
+    return device
+
+
+def rank_out_dir(comm, out):
+    """The run folder of this rank: rank 0's (the one the user reads); the other ranks write theirs (the same
+    results, measured collectively) into a scratch folder that :func:`remove_scratch` removes."""
+    import tempfile
+
+    if comm is None:
+        return out
+    out = comm.bcast(str(out) if comm.Get_rank() == 0 else None, root=0)
+    if comm.Get_rank() == 0:
+        return out
+    return os.path.join(tempfile.mkdtemp(prefix=f"lbmdem-rank{comm.Get_rank()}-"), os.path.basename(out) or "run")
+
+
+def remove_scratch(comm, path):
+    import shutil
+
+    if comm is not None and comm.Get_rank() != 0 and path:
+        shutil.rmtree(os.path.dirname(str(path)), ignore_errors=True)

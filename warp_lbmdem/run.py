@@ -324,6 +324,13 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
                          f"marker): nothing to resume; use --overwrite to run it again, or another --out folder")
     rp = scene.run
     ci = rp.checkpoint_interval
+    from .distributed import world
+
+    ranks = world()
+    if ranks is not None and ci > 0:
+        log(f"run.checkpoint_interval = {ci}: no checkpoints on {ranks.Get_size()} MPI ranks (they are written on one "
+            f"rank only); an interrupted run starts again")
+        ci = 0
     if ci > 0 and ci % rp.check_interval:
         ci = -(-ci // rp.check_interval) * rp.check_interval
         log(f"run.checkpoint_interval = {rp.checkpoint_interval} is not a multiple of run.check_interval = "

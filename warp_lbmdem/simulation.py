@@ -1047,6 +1047,11 @@ class Simulation:
             r.extra["lattice_gradient_scale"] = getattr(self, "gradient_scale", 1.0)
             r.extra["measurement_planes"] = list(self.planes) if self.planes else None
             r.extra["relative_change_per_1000_steps"] = change
+        if self.slab is not None:
+            fs = self.fluid_solver
+            r.extra["mpi"] = {"ranks": self.slab.size, "split_axis": "z", "layers": [list(b) for b in zip(
+                self.slab.bounds[:-1], self.slab.bounds[1:])], "halo_path": fs.exchange.path,
+                "halo_bytes_per_step_rank0": int(self.comm.bcast(fs.exchange.bytes_per_step, root=0))}
         if sc.kind in ("permeability", "sphere_array") and self.frozen:
             from .convergence import discretisation_estimate_for
 
@@ -1054,8 +1059,15 @@ class Simulation:
             r.extra["solid_boundary"] = sc.fluid.solid_boundary
             if self.fluid_model.interpolation != "none":
                 r.extra["interpolation"] = self.fluid_model.interpolation
-                r.extra["cut_links"] = int(self.solid_links.count)
-                r.extra["link_rules"] = self.fluid_solver.link_rules
+                if self.slab is None:
+                    r.extra["cut_links"] = int(self.solid_links.count)
+                    r.extra["link_rules"] = self.fluid_solver.link_rules
+                else:  # the links of the cells each rank owns (a halo's are its neighbour's), summed
+                    nx, ny, _ = self.fluid_model.shape
+                    a, b = self.slab.owned_local
+                    cells = self.solid_links.link_cell
+                    own = int(np.count_nonzero((cells >= a * nx * ny) & (cells < b * nx * ny)))
+                    r.extra["cut_links"] = int(self.comm.allreduce(own))
         if sc.kind == "settling_sphere":
             r.extra.update(self.settling_summary())
         if sc.kind == "image":
@@ -1101,7 +1113,28 @@ class Simulation:
 
 
 def scene_packing(scene, device=None, log=None):
-    """The packing a scene asks for: read from ``particles.file``, or deposited by DEM from its size classes."""
+    """The packing a scene asks for: read from ``particles.file``, or deposited by DEM from its size classes.
+
+    On several MPI ranks rank 0 makes it and sends it to the others (a DEM deposition on a GPU adds its
+    contact forces in no fixed order: every rank must hold the same grains)."""
+    from .distributed import world
+
+    comm = world()
+    if comm is None:
+        return _scene_packing(scene, device, log)
+    pk, err = None, None
+    if comm.Get_rank() == 0:
+        try:
+            pk = _scene_packing(scene, device, log)
+        except SceneError as e:
+            err = str(e)
+    pk, err = comm.bcast((pk, err), root=0)
+    if err is not None:
+        raise SceneError(err)
+    return pk
+
+
+def _scene_packing(scene, device=None, log=None):
     from .packing import Packing, SizeDistribution, bed_depth_estimate, min_packable_count, pack
 
     log = log or (lambda msg: None)

@@ -72,18 +72,57 @@ def _time_steps(solver, a, b, steps, graph):
     return float(np.median(times)) / (2 * pairs)
 
 
-def bench_lbm(size=64, steps=20, collision="trt", precision="fp32", device=None, threads=None, graph=True):
-    """Empty periodic box of size³ cells: MLUPS, bytes per cell update, GB/s and copy-bandwidth fraction."""
+def bench_lbm(size=64, steps=20, collision="trt", precision="fp32", device=None, threads=None, graph=True,
+              comm="auto", weak=False):
+    """Empty periodic box of size³ cells: MLUPS, bytes per cell update, GB/s and copy-bandwidth fraction.
+
+    On several MPI ranks (``comm``; "auto": MPI.COMM_WORLD under mpiexec) the box is split in z-slabs
+    (:mod:`warp_lbmdem.distributed`): strong scaling (the size³ box over the ranks) or, with ``weak``, a
+    box of size × size × (size · ranks) (a size³ block a rank).  The time of a step is the slowest
+    rank's; the row adds the rank count, the halo bytes a rank moves a step, their ratio to the step's
+    own bytes, and the exchange's share of a step (the exchange timed alone)."""
     device = wp.get_device(device)
-    model = FluidModel(shape=(size, size, size), tau=0.8, collision=collision, precision=precision, device=device)
-    solver = FluidSolver(model, threads=threads)
+    if comm == "auto":
+        from ..distributed import world
+
+        comm = world()
+    ranks = comm.Get_size() if comm is not None else 1
+    nz = size * ranks if (weak and ranks > 1) else size
+    kw = dict(shape=(size, size, nz), tau=0.8, collision=collision, precision=precision, device=device)
+    slab = None
+    if ranks > 1:
+        from ..distributed import DistributedFluidSolver, Slab
+
+        slab = Slab(nz, ranks, comm.Get_rank(), periodic_z=True)
+        model = FluidModel(**slab.model_kwargs(kw))
+        solver = DistributedFluidSolver(model, slab, comm, threads=threads)
+        graph = False  # the MPI exchange cannot be captured
+    else:
+        model = FluidModel(**kw)
+        solver = FluidSolver(model, threads=threads)
     rng = np.random.default_rng(0)
-    u0 = rng.uniform(-0.01, 0.01, size=(size, size, size, 3))  # never time on zeros
+    u0 = rng.uniform(-0.01, 0.01, size=(nz, size, size, 3))  # never time on zeros
+    if slab is not None:
+        u0 = slab.local_slice(u0)
     a, b = model.state(u=u0), model.state()
     solver.step(a, b)
     wp.synchronize_device(device)
+    if comm is not None:
+        comm.Barrier()
     t = _time_steps(solver, a, b, steps, graph)
-    cells = model.cell_count
+    halo_t = 0.0
+    if slab is not None:
+        from mpi4py import MPI
+
+        t = comm.allreduce(t, op=MPI.MAX)
+        comm.Barrier()
+        reps = max(4, steps)
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            solver.exchange.exchange(a)
+        wp.synchronize_device(device)
+        halo_t = comm.allreduce((time.perf_counter() - t0) / reps, op=MPI.MAX)
+    cells = size * size * nz
     bpc = model.bytes_per_cell_update
     mlups = cells / t / 1e6
     gbs = mlups * 1e6 * bpc / 1e9
@@ -92,16 +131,26 @@ def bench_lbm(size=64, steps=20, collision="trt", precision="fp32", device=None,
         "device": device.alias,
         "device_name": device.name,
         "size": size,
+        "shape": [size, size, nz],
         "cells": cells,
         "steps": steps,
         "collision": collision,
         "precision": precision,
         "threads": solver.threads,
+        "ranks": ranks,
         "seconds_per_step": t,
         "mlups": mlups,
         "bytes_per_cell_update": bpc,
         "achieved_gb_s": gbs,
     }
+    if slab is not None:
+        from ..distributed import comm_ratio
+
+        block = max(b1 - b0 for b0, b1 in zip(slab.bounds[:-1], slab.bounds[1:]))
+        out.update({"scaling": "weak" if weak else "strong", "halo_path": solver.exchange.path,
+                    "halo_bytes_per_step_per_rank": int(solver.exchange.bytes_per_step),
+                    "halo_to_step_bytes": comm_ratio(size, size, block, precision),
+                    "halo_seconds_per_step": halo_t, "halo_fraction_of_step": halo_t / t if t else float("nan")})
     out.update(kernel_resources(solver))
     if device.is_cuda:
         bw = copy_bandwidth(device)
