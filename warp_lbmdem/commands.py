@@ -38,8 +38,10 @@ def _run(args, comm):
     if getattr(args, "plan", False):  # dry run: the memory plan (warp_lbmdem/memory_plan.py), nothing allocated
         from .memory_plan import plan_memory
 
-        plan = plan_memory(scene, device=args.device)
-        print(plan.report())
+        ranks = args.ranks if args.ranks else (comm.Get_size() if comm is not None else 1)
+        plan = plan_memory(scene, device=args.device, ranks=ranks)
+        if comm is None or comm.Get_rank() == 0:
+            print(plan.report())
         plan.check()
         return 0
     out = rank_out_dir(comm, output_folder(args.out, scene.name))
@@ -116,6 +118,8 @@ def add_subcommands(sub):
     s.add_argument("--plan", action="store_true",
                    help="dry run: resolve the scene and print its plan (lattice shape, cells, memory by part, steps), "
                         "allocate nothing; exit 2 if the run would be refused")
+    s.add_argument("--ranks", type=int, default=None, metavar="N",
+                   help="with --plan: the memory of one rank of N MPI ranks (default: the ranks this was started on)")
     s.add_argument("--memory-limit-gb", type=float, default=None, metavar="GIB",
                    help="most memory the run may plan to use (scene key run.memory_limit_gb; default 90 %% of the "
                         "device's)")

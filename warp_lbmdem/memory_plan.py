@@ -438,6 +438,7 @@ class MemoryPlan:
     notes: list = field(default_factory=list)
     packing: object = field(default=None, repr=False)  # the Packing planned on (re-planning a variant)
     device_total: float | None = None  # the device's memory (bytes), None if unknown
+    ranks: int = 1  # MPI ranks: the levels are one rank's largest block
 
     # --- totals ---------------------------------------------------------------------
     @property
@@ -485,6 +486,9 @@ class MemoryPlan:
         """The plan as lines (``lbmdem run --plan``)."""
         sc = self.scene
         lines = [f"plan of scene {sc.name} ({sc.kind}) on {self.device}"]
+        if self.ranks > 1:
+            lines[0] += (f", per rank of {self.ranks} MPI ranks (the lattice split in z-slabs: the largest block and its "
+                         f"two halo layers; the grains and the packing stage whole on every rank)")
         g = self.geometry
         if g is not None and g.n_grains and sc.kind in ("permeability", "fluidization", "packing"):
             where = {"generate": "generated (box estimated from the grading and porosity)",
@@ -687,8 +691,25 @@ class MemoryPlan:
         return text
 
 
+def _rank_level(lv: LevelPlan, ranks: int, n_grains: int, precision: str) -> LevelPlan:
+    """The largest block of a level split over ``ranks`` MPI ranks in z-slabs (warp_lbmdem.distributed): the
+    lattice-proportional parts of the whole lattice's plan for its layers and two halo layers, the grains'
+    arrays whole on every rank, the halo buffers (five populations of a layer each way, both faces)."""
+    nx, ny, nz = lv.shape
+    block = -(-int(nz) // ranks) + 2
+    f = min(1.0, block / float(nz))
+    parts = {k: v * f for k, v in lv.parts.items() if k != "PSM"}  # (frozen grains with sharp nodes only)
+    item = {"fp16": 2, "fp32": 4, "fp64": 8}[precision]
+    parts["halo"] = 2 * 2 * 5 * nx * ny * item
+    if n_grains:
+        parts["grains"] = n_grains * 104
+    return LevelPlan(lv.cells_per_diameter, (nx, ny, block), lv.dx, lv.cells * f, {k: int(v) for k, v in parts.items()},
+                     host=int(lv.host * f), build=int(lv.build * f), fluid_cells=lv.fluid_cells * f,
+                     links=lv.links * f, buffer_cells_z=lv.buffer_cells_z)
+
+
 def plan_memory(scene, packing=None, device=None, levels=None, device_info=None, image_shape=None,
-                image_porosity=None) -> MemoryPlan:
+                image_porosity=None, ranks=1) -> MemoryPlan:
     """Plan a scene's memory before anything is allocated.
 
     packing : the Packing the run will use (its box and grains), or None: a packing file named by the
@@ -699,6 +720,8 @@ def plan_memory(scene, packing=None, device=None, levels=None, device_info=None,
     device_info : (total bytes or None, alias, is_cuda) instead of asking Warp (tests, re-planning).
     image_shape : scene.kind = "image": the sample's (nz, ny, nx) turned so that the flow runs along z
         (default: read from image.file, turned by domain.flow_axis); image_porosity its pore fraction.
+    ranks : MPI ranks the lattice is split over (z-slabs): the plan is one rank's, its largest block (each
+        rank holds the packing stage and the grains whole).
     """
     kind = scene.kind
     total, alias, cuda = device_info if device_info is not None else device_memory(device)
@@ -741,6 +764,9 @@ def plan_memory(scene, packing=None, device=None, levels=None, device_info=None,
     if kind in ("permeability", "fluidization", "packing") and p.source == "generate" and packing is None:
         packing_bytes = _packing_bytes(scene)
     plans = [_level(scene, geo, int(c), cuda) for c in levels]
+    if ranks > 1:
+        n_g = geo.n_grains if geo is not None else 0
+        plans = [_rank_level(lv, int(ranks), n_g, scene.fluid.precision) for lv in plans]
     user = scene.run.memory_limit_gb
     if user is not None:
         limit, text = user * GiB, f"run.memory_limit_gb = {user:g}"
@@ -754,7 +780,7 @@ def plan_memory(scene, packing=None, device=None, levels=None, device_info=None,
     plan = MemoryPlan(scene=scene, device=alias, cuda=cuda, levels=plans, packing_bytes=packing_bytes, geometry=geo,
                       limit_bytes=limit, limit_text=text,
                       host_limit_bytes=DEVICE_FRACTION * host_total if host_total else None, estimated=estimated,
-                      packing=packing, device_total=total)
+                      packing=packing, device_total=total, ranks=int(ranks))
     if geo is not None and geo.stray:
         plan.notes.append(f"the packing's {geo.stray}")
     for lv in plans:

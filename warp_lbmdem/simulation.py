@@ -209,7 +209,7 @@ class Simulation:
             image_shape = planned_orientation(img.solid.shape, sc, self.flow_axis)
             image_porosity = img.porosity
         plan = plan_memory(sc, packing=self.packing, device=self.device, image_shape=image_shape,
-                           image_porosity=image_porosity,
+                           image_porosity=image_porosity, ranks=self.comm.Get_size() if self.comm is not None else 1,
                            levels=[] if sc.kind == "packing" else [sc.domain.cells_per_diameter])
         self.log(plan.summary())
         plan.check()
