@@ -292,6 +292,39 @@ class HaloExchange:
     def exchange(self, state: FluidState):
         self.finish(state, self.start(state))
 
+    def exchange_cell_layers(self, values: wp.array):
+        """Copy a per-cell (lattice-ordered) array's owned face layers into the neighbours' halo layers (the
+        solid flags of moving grains after a voxelisation: a halo cell's "covered" depends on cells beyond
+        the block, which only its owner sees)."""
+        m = self.solver.model
+        nx, ny, _ = m.shape
+        a, b = self.slab.owned_local
+        layer = nx * ny
+        host = values.numpy() if not self.cuda else None
+        if host is None:
+            host = values.numpy()
+        reqs, recvs = [], []
+        for fc, (send_z, recv_z) in zip(self.faces, self._face_layers(a, b)):
+            buf = np.empty(layer, dtype=host.dtype)
+            reqs.append(self.comm.Irecv(buf.view(np.uint8), source=fc["peer"], tag=fc["tag_in"] + 200))
+            recvs.append((recv_z, buf))
+            out = np.ascontiguousarray(host[send_z * layer:(send_z + 1) * layer])
+            reqs.append(self.comm.Isend(out.view(np.uint8), dest=fc["peer"], tag=fc["tag_out"] + 200))
+        self.MPI.Request.Waitall(reqs)
+        for z, buf in recvs:
+            host[z * layer:(z + 1) * layer] = buf
+        if self.cuda:
+            values.assign(host)
+
+    def _face_layers(self, a, b):
+        """(owned layer sent, halo layer received) of each face, in the order of ``faces``."""
+        out = []
+        if self.slab.above is not None:
+            out.append((b - 1, b))
+        if self.slab.below is not None:
+            out.append((a, a - 1))
+        return out
+
 
 class DistributedFluidSolver(FluidSolver):
     """A FluidSolver of one block of a lattice split over MPI ranks (:class:`Slab`): the step updates the

@@ -24,7 +24,7 @@ import warp as wp
 from .coupling import PsmLattice
 from .kernels import integrate as ki
 from .kernels import voxelize as vk
-from .errors import SceneError, StabilityError
+from .errors import LbmDemError, SceneError, StabilityError
 from .lbm import FluidModel, FluidSolver
 from .references import carman_kozeny_k, settling_reference, terminal_velocity  # noqa: F401 (carman_kozeny_k: public here)
 from .units import G, LatticeUnits, check_lattice_drive  # noqa: F401
@@ -310,6 +310,7 @@ class Simulation:
             self.fluid_solver = DistributedFluidSolver(m, self.slab, self.comm)
             self.log(f"rank {self.slab.rank} of {self.slab.size}: z-layers [{self.slab.z0}, {self.slab.z1}) of "
                      f"{self.shape[2]}, halo exchange through {self.fluid_solver.exchange.path} buffers")
+            self._sync_halo_flags()
         else:
             self.fluid_solver = FluidSolver(m)
         self.fluid_state = m.state()
@@ -327,10 +328,11 @@ class Simulation:
         sc = self.scene
         n = self.comm.Get_size()
         why = None
-        if not self.frozen or kw.get("moving_solids"):
-            why = "moving grains (scene.kind settling_sphere, fluidization, or particles.frozen = false)"
-        elif kw.get("psm"):
-            why = "fluid.solid_boundary = 'psm' (the default 'interpolated' and 'bounce_back' run on several ranks)"
+        periodic_z = bool(tuple(kw.get("periodic", (True, True, True)))[2])
+        if kw.get("psm") and periodic_z:
+            why = ("partially saturated cells (fluid.solid_boundary = 'psm', or moving grains) on a lattice periodic "
+                   "along z (the sharp boundaries 'interpolated' and 'bounce_back' of frozen grains run on several ranks "
+                   "there)")
         elif sc.fluid.solid_boundary == "interpolated" and sc.fluid.interpolation == "quadratic" and \
                 sc.kind in ("permeability", "sphere_array"):
             why = ("fluid.interpolation = 'quadratic' (it reads two layers into the neighbour block; 'cli' (default) "
@@ -415,7 +417,10 @@ class Simulation:
         # (a sharp boundary's fluid model has no partially saturated cells: the grains' lattice
         # geometry is kept on a model of its own)
         geo = FluidModel(shape=m.shape, periodic=m.periodic, psm=True, fixed_grains=True, device=d) if sharp else m
-        self.psm = PsmLattice(geo, n, self.units.dx, self.units.dt, origin=tuple(self.origin),
+        origin = np.asarray(self.origin, dtype=np.float64).copy()
+        if self.slab is not None:  # this rank's block: its lattice corner (the grains voxelised in its coordinates)
+            origin[2] += self.slab.offset * self.units.dx
+        self.psm = PsmLattice(geo, n, self.units.dx, self.units.dt, origin=tuple(origin),
                               subsamples=self.scene.fluid.solid_subsamples, max_radius_m=float(np.max(radii)))
         self._pos = wp.array(self.grain_positions.astype(np.float32), dtype=wp.vec3, device=d)
         self._vel = wp.zeros(n, dtype=wp.vec3, device=d)
@@ -600,7 +605,22 @@ class Simulation:
         """Hydrodynamic force and torque on each moving grain, into its external force."""
         st = self.dem_state
         u = self.units
-        self.psm.hydrodynamic_forces(st.external_force, st.external_torque, u.force_scale, u.torque_scale)
+        if self.slab is None:
+            self.psm.hydrodynamic_forces(st.external_force, st.external_torque, u.force_scale, u.torque_scale)
+            return
+        # several ranks: each rank's cells give a part of every grain's force and torque; summed over the
+        # ranks, every rank then takes the same DEM sub-steps with the whole force
+        from mpi4py import MPI
+
+        from .coupling import _scale_into
+
+        f_lu, t_lu = self.psm.hydrodynamic_forces()
+        for arr, out, scale in ((f_lu, st.external_force, u.force_scale), (t_lu, st.external_torque, u.torque_scale)):
+            part = arr.numpy().astype(np.float64)
+            total = np.empty_like(part)
+            self.comm.Allreduce(part, total, op=MPI.SUM)
+            arr.assign(total.astype(np.float32))
+            _scale_into(arr, scale, out)
 
     def _stage_dem(self, macro):
         """n DEM sub-steps with the hydrodynamic force held; with virtual mass, this step's mean
@@ -620,6 +640,13 @@ class Simulation:
         st = self.dem_state
         self.psm.update(st.position, st.velocity, st.angular_velocity, self._grain_radius_si, check=False)
         wp.copy(self._pos_voxelised, st.position)
+        self._sync_halo_flags()
+
+    def _sync_halo_flags(self):
+        """Several ranks, moving grains: the halo layers' solid flags from their owners (whether a cell is
+        covered depends on its neighbours' entries, one layer beyond a block's halo)."""
+        if self.slab is not None and self.fluid_model.moving_solids:
+            self.fluid_solver.exchange.exchange_cell_layers(self.fluid_model.flags)
 
     def _refresh_kinematics(self):
         st = self.dem_state
@@ -636,7 +663,9 @@ class Simulation:
         """Whole steps replay from graphs: on CUDA by default (``use_graphs = None``), never with
         per-step callbacks, and not after a capture failed."""
         use = self.device.is_cuda if self.use_graphs is None else bool(self.use_graphs)
-        return use and not self.callbacks and self._graph_error is None and self.fluid_model is not None
+        # (several MPI ranks: the halo exchange between the launches cannot be captured)
+        return use and not self.callbacks and self._graph_error is None and self.fluid_model is not None \
+            and self.slab is None
 
     def _graph_key(self, macro_last):
         key = [id(self.fluid_state), bool(macro_last), self.fluid_solver._scalars()]
@@ -738,6 +767,18 @@ class Simulation:
                                  step=self.step_count, particle=bad)
         self.grain_positions = pos.astype(np.float64)
         self.grain_velocities = vel.astype(np.float64)
+        if self.slab is not None:
+            # every rank steps every grain with the same summed forces: they must stay the same grains
+            from mpi4py import MPI
+
+            ref = self.comm.bcast(pos if self.comm.Get_rank() == 0 else None, root=0)
+            dev = self.comm.allreduce(float(np.max(np.abs(pos.astype(np.float64) - ref))) if pos.size else 0.0,
+                                      op=MPI.MAX)
+            self.grain_divergence_m = max(getattr(self, "grain_divergence_m", 0.0), dev)
+            if dev > 1e-3 * float(np.min(self.grain_radii)):
+                raise LbmDemError(f"the ranks' grains differ by {dev:.3g} m at fluid step {self.step_count} (more than "
+                                  f"1e-3 of the smallest radius): the DEM is not reproducible across ranks on "
+                                  f"{self.device.alias}; run on one rank")
         speed = np.linalg.norm(vel, axis=1)
         cells = speed * self.units.dt / self.units.dx
         i = int(np.argmax(cells))
@@ -753,7 +794,7 @@ class Simulation:
         u = self.units
         if self.scene.kind == "settling_sphere":
             vel = self.dem_state.velocity.numpy()[0]
-            ma = float(np.max(np.linalg.norm(self.fluid_state.velocity_numpy(), axis=-1))) * math.sqrt(3.0)
+            ma = float(self._plane_profiles()["u_max"][0]) * math.sqrt(3.0)
             w = float(vel[2])
             return {"discharge_velocity_m_s": float("nan"), "pressure_drop_pa": float("nan"),
                     "hydraulic_gradient": float("nan"), "k_m_s": float("nan"), "mach": ma,
@@ -906,9 +947,10 @@ class Simulation:
             self.fluidization_progress = {"table": list(steps_table), "index": idx, "start": start}
             res = Simulation.run(self, progress=progress, max_steps=start + sc.run.max_steps, on_check=on_check)
             converged_all &= res.converged
-            rho = self.fluid_state.rho_numpy()
+            prof = self._plane_profiles()
+            nxy = self.shape[0] * self.shape[1]
             # pressure drop over the whole column between the planes next to the two faces
-            dp = self.units.pressure_to_physical((rho[1].mean() - rho[-2].mean()) / 3.0)
+            dp = self.units.pressure_to_physical((prof["rho"][1] / nxy - prof["rho"][-2] / nxy) / 3.0)
             lift = float(np.sum(self.dem_state.external_force.numpy()[:, 2]))
             pos = self.dem_state.position.numpy().astype(np.float64)
             height = self._bed_height(pos, self.grain_radii)
@@ -1052,6 +1094,8 @@ class Simulation:
             r.extra["mpi"] = {"ranks": self.slab.size, "split_axis": "z", "layers": [list(b) for b in zip(
                 self.slab.bounds[:-1], self.slab.bounds[1:])], "halo_path": fs.exchange.path,
                 "halo_bytes_per_step_rank0": int(self.comm.bcast(fs.exchange.bytes_per_step, root=0))}
+            if getattr(self, "moving", False):
+                r.extra["mpi"]["grain_divergence_max_m"] = float(getattr(self, "grain_divergence_m", 0.0))
         if sc.kind in ("permeability", "sphere_array") and self.frozen:
             from .convergence import discretisation_estimate_for
 
