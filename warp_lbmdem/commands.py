@@ -10,11 +10,6 @@ def _cmd_run(args):
     from .distributed import rank_device
 
     args.device = rank_device(comm, args.device)
-    if args.resume:
-        from .errors import SceneError
-
-        raise SceneError(f"--resume: a run on {comm.Get_size()} MPI ranks writes no checkpoints (they are written on one "
-                         f"rank only); run it again, or resume a one-rank run without mpiexec")
     if comm.Get_rank() != 0:
         args.quiet = True  # rank 0 prints and writes the run folder the user reads
     return _run(args, comm)

@@ -479,12 +479,13 @@ def load_packing_file(path, log=None) -> Packing:
         raise SceneError(f"packing file '{name}': 'radii' must be > 0 (m): {int(bad.sum())} grain(s) with a zero "
                          f"or negative radius (first: grain {i}, radius {float(rad[i]):.6g} m)")
     lo_len, hi_len = LENGTH_RANGE
-    bad = (rad < lo_len) | (rad > hi_len)
+    # (compared in float64: a float32 file's values against the float64 bounds without an overflowing cast)
+    bad = (rad.astype(np.float64) < lo_len) | (rad.astype(np.float64) > hi_len)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise SceneError(f"packing file '{name}': 'radii' must lie in [{lo_len:g}, {hi_len:g}] m: {int(bad.sum())} "
                          f"grain(s) outside (first: grain {i}, radius {float(rad[i]):.6g} m)")
-    bad = np.any(np.abs(pos) > hi_len, axis=1)
+    bad = np.any(np.abs(pos.astype(np.float64)) > hi_len, axis=1)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise SceneError(f"packing file '{name}': 'positions' must lie within ±{hi_len:g} m: {int(bad.sum())} "

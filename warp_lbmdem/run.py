@@ -17,7 +17,8 @@ import warp as wp
 from .dem import ContactState, ParticleState
 from .errors import LbmDemError, SceneError
 from .kernels.lattice import Q
-from .output import INCOMPLETE_MARKER, RunFolder, UsdSceneWriter, plot_convergence, plot_velocity_slice, to_jsonable
+from .output import (INCOMPLETE_MARKER, RunFolder, UsdSceneWriter, load_checkpoint, plot_convergence, plot_velocity_slice,
+                     save_checkpoint, to_jsonable)
 from .scene import load_scene, scene_to_dict, scene_to_toml
 from .simulation import Simulation
 
@@ -249,6 +250,51 @@ def _restore(sim, step, arrays):
         sim.fluidization_resume = json.loads(str(arrays["fluidization_progress"]))
 
 
+def _rank_dir(shared):
+    return Path(shared) / "checkpoints" / "ranks"
+
+
+def _rank_file(shared, rank, step):
+    """A rank's checkpoint file of a run on several MPI ranks (its block of the lattice; the rest as rank 0's)."""
+    p = _rank_dir(shared) / f"rank_{int(rank):05d}_step_{int(step):09d}.npz"
+    p.parent.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def _check_rank_count(loaded, ranks):
+    """A checkpoint resumes on the rank count that wrote it (each rank file holds one block)."""
+    wrote = int((loaded[3].get("mpi") or {}).get("ranks", 1))
+    if wrote != ranks:
+        how = f"mpiexec -n {wrote} lbmdem run ... --resume" if wrote > 1 else "lbmdem run ... --resume without mpiexec"
+        raise SceneError(f"checkpoint '{loaded[0].name}' was written by {wrote} MPI rank(s), this run has {ranks}: each "
+                         f"rank's file holds its own block of the lattice; resume with {how}")
+
+
+def _rank_checkpoint(comm, shared, loaded, log):
+    """Several ranks resuming: rank 0's choice of checkpoint (step and the rank count that wrote it) to every
+    rank, and each rank's own block from its rank file; a rank file that cannot be read stops every rank
+    with the files named."""
+    info = None
+    if comm.Get_rank() == 0 and loaded is not None:
+        _check_rank_count(loaded, comm.Get_size())
+        info = loaded[1]
+    step = comm.bcast(info, root=0)
+    if step is None:
+        return None
+    err, mine = None, None
+    try:
+        path = _rank_file(shared, comm.Get_rank(), step)
+        st, arrays, meta = load_checkpoint(path)
+        mine = (path, st, arrays, meta) if comm.Get_rank() != 0 else (loaded[0], st, arrays, loaded[3])
+    except (LbmDemError, OSError) as e:
+        err = f"rank {comm.Get_rank()}: {e}"
+    errs = [e for e in comm.allgather(err) if e]
+    if errs:
+        raise SceneError("cannot resume: the rank files of checkpoint step " f"{step} do not all read back:\n  " +
+                         "\n  ".join(errs) + "\nuse --overwrite to start the run again")
+    return mine
+
+
 def _finished_state(sim):
     """(done, converged, change): whether ``sim.run`` would stop at the current state without a step
     (run.max_steps reached, or the convergence test of Simulation.run passing), from the restored
@@ -319,28 +365,29 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
     ``extra["checkpoint_interval_used"]``."""
     log = log or (lambda msg: None)
     out_path = Path(out_dir)
-    if resume and (out_path / "results.json").exists() and not RunFolder.is_incomplete(out_path):
+    if resume and (out_path / "results.json").exists() and not RunFolder.is_incomplete(out_path) and \
+            (world() is None or world().Get_rank() == 0):
         raise SceneError(f"run folder '{out_path}' holds a complete run (results.json, no {INCOMPLETE_MARKER} "
                          f"marker): nothing to resume; use --overwrite to run it again, or another --out folder")
     rp = scene.run
     ci = rp.checkpoint_interval
     from .distributed import world
 
-    ranks = world()
-    if ranks is not None and ci > 0:
-        log(f"run.checkpoint_interval = {ci}: no checkpoints on {ranks.Get_size()} MPI ranks (they are written on one "
-            f"rank only); an interrupted run starts again")
-        ci = 0
+    comm = world()  # several MPI ranks: rank 0 holds the run folder, every rank its block's checkpoint file
+    rank = comm.Get_rank() if comm is not None else 0
+    lead = rank == 0
     if ci > 0 and ci % rp.check_interval:
         ci = -(-ci // rp.check_interval) * rp.check_interval
         log(f"run.checkpoint_interval = {rp.checkpoint_interval} is not a multiple of run.check_interval = "
             f"{rp.check_interval} (checkpoints are written at checks): using {ci}")
-    folder = RunFolder(out_dir, resume=resume, overwrite=overwrite)
+    # (the other ranks' out_dir is a scratch folder of their own: warp_lbmdem.distributed.rank_out_dir)
+    folder = RunFolder(out_dir, resume=resume and lead, overwrite=overwrite)
+    shared = Path(comm.bcast(str(folder.path), root=0)) if comm is not None else folder.path
     with folder:
         t0 = time.perf_counter()
         packing_file = folder.file("packing.npz")
         loaded, bad, ref_hash, against = None, [], None, None
-        if resume:
+        if resume and lead:
             # before anything is built or written: the checkpoint to continue (the newest that reads
             # back) and the scene / packing that wrote it, which this scene and packing must match
             loaded, bad = _checkpoint_to_resume(folder, log)
@@ -360,11 +407,17 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
                 if scene.particles.source == "file":  # results.json names the file: it must hold this packing
                     _check_packing(ref_hash, Packing.load(scene.particles.file), "particles.file", against,
                                    out_path, scene)
+        if comm is not None:  # every rank runs rank 0's packing (the run folder's, or the one passed)
+            packing = comm.bcast(packing, root=0)
+            if resume:
+                loaded = _rank_checkpoint(comm, shared, loaded, log)
+        elif resume and loaded is not None:
+            _check_rank_count(loaded, 1)
         sim = Simulation(scene, device=device, packing=packing, log=log, initial_fields=initial_fields)
         pk_hash = packing_fingerprint(sim.packing)
         if resume and ref_hash is not None and pk_hash is not None and pk_hash != ref_hash:  # (a packing made anew)
             _check_packing(ref_hash, sim.packing, "the scene's packing, made anew", against, out_path, scene)
-        if sim.packing is not None and not packing_file.exists():
+        if sim.packing is not None and not packing_file.exists() and lead:
             sim.packing.save(packing_file)
         folder.write_text("scene.toml", scene_to_toml(scene))
         # recorded in every checkpoint (see RESUME_MAY_CHANGE): the whole resolved scene and the packing's hash
@@ -377,8 +430,9 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
                 ck, step, arrays, meta = loaded
                 _restore(sim, step, arrays)
                 for p, _why in bad:  # the steps they held are run again: set aside, kept for inspection
-                    p.replace(p.with_name(p.name + ".corrupt"))
-                    log(f"{p.name} set aside as {p.name}.corrupt")
+                    if lead:
+                        p.replace(p.with_name(p.name + ".corrupt"))
+                        log(f"{p.name} set aside as {p.name}.corrupt")
                 start_step = step
                 prior_wall = float(meta.get("wall_time_s", 0.0))
                 log(f"resumed from {ck.name} (step {step})")
@@ -431,9 +485,23 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
                 if _finished_state(s)[0]:  # the run stops here: keep the check's fields to measure from
                     arrays["macro_rho"] = s.fluid_state.rho.numpy()
                     arrays["macro_u"] = s.fluid_state.u.numpy()
-                folder.save_checkpoint(s.step_count, arrays,
-                                       {"scene": scene.name, "wall_time_s": prior_wall + time.perf_counter() - t0,
-                                        "fingerprint": fingerprint})
+                meta = {"scene": scene.name, "wall_time_s": prior_wall + time.perf_counter() - t0,
+                        "fingerprint": fingerprint}
+                if comm is None:
+                    folder.save_checkpoint(s.step_count, arrays, meta)
+                    return
+                # several ranks: every rank's block to its own file, then (all written) rank 0's checkpoint, which
+                # names the rank count and the blocks: a checkpoint in checkpoints/ means every rank file is there
+                sl = sim.slab
+                save_checkpoint(_rank_file(shared, rank, s.step_count), s.step_count, arrays,
+                                {"rank": rank, "ranks": sl.size, "layers": [sl.z0, sl.z1]})
+                for old in sorted(_rank_dir(shared).glob(f"rank_{rank:05d}_step_*.npz"))[:-2]:
+                    old.unlink(missing_ok=True)
+                comm.Barrier()
+                if lead:
+                    meta["mpi"] = {"ranks": sl.size, "layers": [list(b) for b in zip(sl.bounds[:-1], sl.bounds[1:])]}
+                    folder.save_checkpoint(s.step_count, arrays, meta)
+                comm.Barrier()
 
         if nothing_left is not None:
             results = sim._results(0.0, converged=nothing_left[0], change=nothing_left[1])
