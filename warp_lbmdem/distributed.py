@@ -16,8 +16,10 @@ contiguous range of cells) plus one halo layer on each side that has a neighbour
 * :class:`DistributedFluidSolver` is a :class:`~warp_lbmdem.lbm.FluidSolver` over the owned layers:
   a step computes the layers next to a neighbour first, posts the exchange, computes the interior
   while the messages travel, then writes the received halo.  Every owned cell does exactly the
-  arithmetic of the one-rank step (its pulls read the same values), so the populations are bit
-  for bit those of one rank.
+  arithmetic of the one-rank step (its pulls read the same values): with the same solid geometry
+  (frozen grains' sharp boundaries are computed in the whole lattice's coordinates) the populations
+  are bit for bit those of one rank.  Partially saturated cells and moving grains are voxelised in
+  the block's coordinates and their forces summed over the ranks: the same to float32 rounding.
 
 One rank (no ``mpiexec``, or ``-n 1``) never enters this module's solver: it is today's code path.
 """
