@@ -365,17 +365,16 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
     ``extra["checkpoint_interval_used"]``."""
     log = log or (lambda msg: None)
     out_path = Path(out_dir)
-    if resume and (out_path / "results.json").exists() and not RunFolder.is_incomplete(out_path) and \
-            (world() is None or world().Get_rank() == 0):
-        raise SceneError(f"run folder '{out_path}' holds a complete run (results.json, no {INCOMPLETE_MARKER} "
-                         f"marker): nothing to resume; use --overwrite to run it again, or another --out folder")
-    rp = scene.run
-    ci = rp.checkpoint_interval
     from .distributed import world
 
     comm = world()  # several MPI ranks: rank 0 holds the run folder, every rank its block's checkpoint file
     rank = comm.Get_rank() if comm is not None else 0
     lead = rank == 0
+    if resume and (out_path / "results.json").exists() and not RunFolder.is_incomplete(out_path) and lead:
+        raise SceneError(f"run folder '{out_path}' holds a complete run (results.json, no {INCOMPLETE_MARKER} "
+                         f"marker): nothing to resume; use --overwrite to run it again, or another --out folder")
+    rp = scene.run
+    ci = rp.checkpoint_interval
     if ci > 0 and ci % rp.check_interval:
         ci = -(-ci // rp.check_interval) * rp.check_interval
         log(f"run.checkpoint_interval = {rp.checkpoint_interval} is not a multiple of run.check_interval = "
