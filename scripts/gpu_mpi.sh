@@ -1,6 +1,10 @@
 #!/usr/bin/env bash
 # Two MPI ranks sharing one GPU: the CUDA halo path (docs/distributed.md). Run from the repository root with
-# warp-lang importable and mpi4py + the MPICH wheel installed in $MPISITE (pip install --target); results to $OUT.
+# warp-lang importable and mpi4py + the MPICH wheel installed in $MPISITE; results to $OUT.
+# The wheels for a machine without a package registry (Python 3.12), made where pip reaches PyPI:
+#   pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+#     --platform manylinux_2_28_x86_64 --platform manylinux2014_x86_64 --platform manylinux1_x86_64 -d .whl/mpi mpi4py mpich
+# and there: python3 -m pip install --no-deps --no-index --target ~/mpisite .whl/mpi/*.whl
 export PYTHONPATH=${MPISITE:-$HOME/mpisite}:$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
 MPIEXEC=${MPISITE:-$HOME/mpisite}/bin/mpiexec
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
