@@ -214,7 +214,15 @@ def main(argv=None):
     # several MPI ranks: an error is printed once (rank 0 at once, another rank after a pause in which rank 0's
     # abort, if it has the same error, ends it) and every rank stops with its exit code (MPI_Abort: a rank
     # waiting in a collective would wait forever)
-    code = _main(args, quiet=comm.Get_rank() != 0)
+    try:
+        code = _main(args, quiet=comm.Get_rank() != 0)
+    except BaseException:  # --debug re-raises: the traceback, then every rank stops (none waits in a collective)
+        import traceback
+
+        traceback.print_exc()
+        sys.stderr.flush()
+        comm.Abort(EXIT_OTHER)
+        raise
     if code != EXIT_OK:
         comm.Abort(code)
     return code

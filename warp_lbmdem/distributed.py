@@ -267,15 +267,16 @@ class HaloExchange:
         messages; returns the requests."""
         reqs = []
         for fc in self.faces:
-            reqs.append(self.comm.Irecv(self._mpi_buf(fc, "recv"), source=fc["peer"], tag=fc["tag_in"]))
-        for fc in self.faces:
             if fc["ns"]:
                 wp.launch(kh.pack_columns, dim=(5, fc["ns"]), inputs=[state.f, fc["send_dirs_a"], fc["send"][0]],
                           outputs=[fc["send_buf"]], device=self.device)
             if self.cuda and not self.cuda_aware:
                 wp.copy(fc["send_host"], fc["send_buf"])
         if self.cuda:
+            # (also before the receives are posted: the last step's unpack may still read their buffers)
             wp.synchronize_device(self.device)
+        for fc in self.faces:
+            reqs.append(self.comm.Irecv(self._mpi_buf(fc, "recv"), source=fc["peer"], tag=fc["tag_in"]))
         for fc in self.faces:
             reqs.append(self.comm.Isend(self._mpi_buf(fc, "send"), dest=fc["peer"], tag=fc["tag_out"]))
         return reqs
@@ -487,3 +488,16 @@ def remove_scratch(comm, path):
 
     if comm is not None and comm.Get_rank() != 0 and path:
         shutil.rmtree(os.path.dirname(str(path)), ignore_errors=True)
+
+
+def lead_value(value):
+    """Rank 0's ``value`` on every rank (each rank's own on one rank): the decisions taken from the run folder,
+    which only rank 0 holds (the other ranks write into scratch folders), must be the same on every rank."""
+    comm = world()
+    return value if comm is None else comm.bcast(value, root=0)
+
+
+def is_lead() -> bool:
+    """This process writes the run folder: one rank, or rank 0 of several."""
+    comm = world()
+    return comm is None or comm.Get_rank() == 0

@@ -26,6 +26,7 @@ import numpy as np
 
 from .convergence import convergence_study
 from .errors import SceneError
+from .distributed import is_lead, lead_value
 from .output import RunFolder
 from .units import G
 
@@ -66,13 +67,14 @@ def run_ladder(scene, out_dir, device=None, resume=False, overwrite=False, progr
     log = log or (lambda msg: None)
     check_ladder(scene)
     levels = list(scene.run.resolutions)
-    folder = RunFolder(out_dir, resume=resume, overwrite=overwrite)
+    folder = RunFolder(out_dir, resume=resume and is_lead(), overwrite=overwrite)  # (other ranks: scratch)
     with folder:
         t0 = time.perf_counter()
         packing = None
         if scene.kind == "permeability":  # one packing for every level (a sphere array has none)
             pk_file = folder.file("packing.npz")
-            packing = Packing.load(pk_file) if (resume and pk_file.exists()) else None
+            # (several MPI ranks: rank 0's folder decides; lead_value is the value itself on one rank)
+            packing = lead_value(Packing.load(pk_file) if (resume and pk_file.exists()) else None)
             if packing is None:
                 packing = scene_packing(scene, device=device, log=log)
                 packing.save(pk_file)
@@ -83,8 +85,9 @@ def run_ladder(scene, out_dir, device=None, resume=False, overwrite=False, progr
             sub = level_folder(out_dir, n)
             level_scene = scene.with_overrides({"domain.cells_per_diameter": int(n), "run.resolutions": None})
             done = sub / "results.json"
-            if resume and done.exists() and not RunFolder.is_incomplete(sub):
-                res = json.loads(done.read_text())
+            res = lead_value(json.loads(done.read_text()) if resume and done.exists() and
+                             not RunFolder.is_incomplete(sub) else None)
+            if res is not None:
                 check_finished_run(sub, level_scene, res.get("scene_resolved"))
                 rows.append(_row(n, res, reused=True))
                 log(f"level {i + 1}/{len(levels)} ({n} cells/d): kept from the earlier run, k = {res['k_m_s']:.4g} m/s")
@@ -98,7 +101,7 @@ def run_ladder(scene, out_dir, device=None, resume=False, overwrite=False, progr
                 keep["shape"] = list(sim.shape)
                 keep["started_from_coarser"] = bool(sim.initial_fields_used)
 
-            results, _ = run_scene(level_scene, sub, device=device, resume=resume and sub.exists(),
+            results, _ = run_scene(level_scene, sub, device=device, resume=lead_value(resume and sub.exists()),
                                    overwrite=overwrite, progress=progress, log=log, packing=packing,
                                    initial_fields=fields, on_finish=grab,
                                    desc=f"level {i + 1}/{len(levels)} ({n} cells/d)")
@@ -263,7 +266,7 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
 
     log = log or (lambda msg: None)
     seeds = list(scene.particles.seeds)
-    folder = RunFolder(out_dir, resume=resume, overwrite=overwrite)
+    folder = RunFolder(out_dir, resume=resume and is_lead(), overwrite=overwrite)  # (other ranks: scratch)
     with folder:
         t0 = time.perf_counter()
         per = []
@@ -273,18 +276,19 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
             # (the first seed's calibration, particles.deposition_s, is tried first for every seed)
             sc = scene.with_overrides({"particles.seed": int(seed), "particles.seeds": None})
             log(f"sample {i + 1}/{len(seeds)}: particles.seed = {seed}")
-            if resume and (sub / "results.json").exists() and not RunFolder.is_incomplete(sub):
-                d = json.loads((sub / "results.json").read_text())
+            d = lead_value(json.loads((sub / "results.json").read_text()) if resume and (sub / "results.json").exists()
+                           and not RunFolder.is_incomplete(sub) else None)
+            if d is not None:
                 check_finished_run(sub, sc, d.get("scene_resolved"))
                 per.append({"seed": int(seed), "k_m_s": float(d["k_m_s"]), "porosity": float(d["porosity"]),
                             "k_band_m_s": d.get("k_band_m_s"), "kept_from_earlier_run": True})
                 continue
             if sc.run.resolutions is not None:
-                res, _ = run_ladder(sc, sub, device=device, resume=resume and sub.exists(), overwrite=overwrite,
+                res, _ = run_ladder(sc, sub, device=device, resume=lead_value(resume and sub.exists()), overwrite=overwrite,
                                     progress=progress, log=log)
                 band = res.extra["ladder"]["k_band_m_s"]
             else:
-                res, _ = run_scene(sc, sub, device=device, resume=resume and sub.exists(), overwrite=overwrite,
+                res, _ = run_scene(sc, sub, device=device, resume=lead_value(resume and sub.exists()), overwrite=overwrite,
                                    progress=progress, log=log)
                 band = None
             per.append({"seed": int(seed), "k_m_s": float(res.k_m_s), "porosity": float(res.porosity),

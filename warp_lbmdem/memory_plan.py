@@ -691,14 +691,17 @@ class MemoryPlan:
         return text
 
 
-def _rank_level(lv: LevelPlan, ranks: int, n_grains: int, precision: str) -> LevelPlan:
+def _rank_level(lv: LevelPlan, ranks: int, n_grains: int, precision: str, sharp: bool) -> LevelPlan:
     """The largest block of a level split over ``ranks`` MPI ranks in z-slabs (warp_lbmdem.distributed): the
     lattice-proportional parts of the whole lattice's plan for its layers and two halo layers, the grains'
     arrays whole on every rank, the halo buffers (five populations of a layer each way, both faces)."""
     nx, ny, nz = lv.shape
     block = -(-int(nz) // ranks) + 2
     f = min(1.0, block / float(nz))
-    parts = {k: v * f for k, v in lv.parts.items() if k != "PSM"}  # (frozen grains with sharp nodes only)
+    # the lattice's parts for the block; partially saturated cells (moving grains, PSM) and the DEM kept whole:
+    # every rank voxelises and steps every grain (an upper bound for the cell-proportional part of PSM)
+    # (frozen grains with sharp nodes build no partially saturated cells on several ranks)
+    parts = {k: (v if k in ("PSM", "DEM") else v * f) for k, v in lv.parts.items() if not (sharp and k == "PSM")}
     item = {"fp16": 2, "fp32": 4, "fp64": 8}[precision]
     parts["halo"] = 2 * 2 * 5 * nx * ny * item
     if n_grains:
@@ -766,7 +769,9 @@ def plan_memory(scene, packing=None, device=None, levels=None, device_info=None,
     plans = [_level(scene, geo, int(c), cuda) for c in levels]
     if ranks > 1:
         n_g = geo.n_grains if geo is not None else 0
-        plans = [_rank_level(lv, int(ranks), n_g, scene.fluid.precision) for lv in plans]
+        sharp = kind in ("permeability", "fluidization", "sphere_array", "settling_sphere") and \
+            _config(scene, cuda)["sharp"]
+        plans = [_rank_level(lv, int(ranks), n_g, scene.fluid.precision, sharp) for lv in plans]
     user = scene.run.memory_limit_gb
     if user is not None:
         limit, text = user * GiB, f"run.memory_limit_gb = {user:g}"

@@ -370,6 +370,8 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
     comm = world()  # several MPI ranks: rank 0 holds the run folder, every rank its block's checkpoint file
     rank = comm.Get_rank() if comm is not None else 0
     lead = rank == 0
+    if comm is not None:
+        resume = bool(comm.bcast(resume, root=0))
     if resume and (out_path / "results.json").exists() and not RunFolder.is_incomplete(out_path) and lead:
         raise SceneError(f"run folder '{out_path}' holds a complete run (results.json, no {INCOMPLETE_MARKER} "
                          f"marker): nothing to resume; use --overwrite to run it again, or another --out folder")
@@ -447,8 +449,10 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
         usd = None
         frame_every = None
         # a finished run resumed at its end keeps its scene.usda (a new one would hold one frame)
-        if sim.fluid_model is not None and rp.output_frames > 0 and not (
-                nothing_left is not None and folder.file("scene.usda").exists()):
+        keep_usd = nothing_left is not None and folder.file("scene.usda").exists()
+        if comm is not None:  # (rank 0's folder decides: the frames gather the velocity slice from every rank)
+            keep_usd = bool(comm.bcast(keep_usd, root=0))
+        if sim.fluid_model is not None and rp.output_frames > 0 and not keep_usd:
             usd = UsdSceneWriter(folder.file("scene.usda"), meters_per_unit=1.0, up_axis="Z",
                                  time_codes_per_second=1.0 / (sim.units.dt * rp.check_interval))
             frame_every = max(1, rp.max_steps // (rp.output_frames * rp.check_interval)) * rp.check_interval
@@ -494,13 +498,14 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
                 sl = sim.slab
                 save_checkpoint(_rank_file(shared, rank, s.step_count), s.step_count, arrays,
                                 {"rank": rank, "ranks": sl.size, "layers": [sl.z0, sl.z1]})
-                for old in sorted(_rank_dir(shared).glob(f"rank_{rank:05d}_step_*.npz"))[:-2]:
-                    old.unlink(missing_ok=True)
                 comm.Barrier()
                 if lead:
                     meta["mpi"] = {"ranks": sl.size, "layers": [list(b) for b in zip(sl.bounds[:-1], sl.bounds[1:])]}
                     folder.save_checkpoint(s.step_count, arrays, meta)
                 comm.Barrier()
+                # (pruned after rank 0's checkpoint: the rank files of the checkpoints it keeps stay)
+                for old in sorted(_rank_dir(shared).glob(f"rank_{rank:05d}_step_*.npz"))[:-2]:
+                    old.unlink(missing_ok=True)
 
         if nothing_left is not None:
             results = sim._results(0.0, converged=nothing_left[0], change=nothing_left[1])

@@ -593,6 +593,14 @@ class Simulation:
         wp.launch(vk.moved_beyond, dim=self.dem_model.count,
                   inputs=[st.position, self._pos_voxelised, box_len, periodic, REVOXELISE_CELLS * self.units.dx],
                   outputs=[self._revoxelise], device=self.device)
+        if self.slab is not None:  # several ranks: one decision for all (the re-voxelisation exchanges halo flags)
+            from mpi4py import MPI
+
+            if self.comm.allreduce(int(self._revoxelise.numpy()[0]), op=MPI.MAX):
+                self._revoxelise_grains()
+            else:
+                self._refresh_kinematics()
+            return
         wp.capture_if(self._revoxelise, on_true=self._revoxelise_grains, on_false=self._refresh_kinematics)
 
     def _stage_fluid(self, macro):
