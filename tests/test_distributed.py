@@ -276,12 +276,16 @@ def _mpi_env(tmp=None):
     return env
 
 
-needs_mpi = pytest.mark.skipif(_mpiexec() is None, reason="mpiexec not found")
+def _require_mpi():
+    """The test extra installs mpi4py and MPICH (mpiexec): without them these tests fail, they do not skip."""
+    import mpi4py  # noqa: F401
+
+    assert _mpiexec() is not None, "mpiexec not found: pip install '.[test]' installs MPICH's mpiexec"
 
 
 def run_check(tmp_path, n, case, *args, timeout=300):
     """mpiexec -n n python tests/mpi_check.py case OUT args; the JSON rank 0 wrote."""
-    pytest.importorskip("mpi4py")
+    _require_mpi()
     out = Path(tmp_path) / f"{case}-{n}.json"
     cmd = [_mpiexec(), "-n", str(n), sys.executable, str(MPI_CHECK), case, str(out), *map(str, args)]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=_mpi_env(), cwd=HERE.parent)
@@ -324,7 +328,6 @@ def assert_bit_identical(results, n):
     assert max(x["u_max_owned"] for x in results) == pytest.approx(results[0]["u_max_one_rank"], rel=1e-6)
 
 
-@needs_mpi
 @pytest.mark.parametrize("n", [2, 3])
 def test_mpi_duct_bit_identical(tmp_path, n):
     d = run_check(tmp_path, n, "duct")
@@ -347,8 +350,7 @@ BED_SPECS = ["fp32:lattice", "fp64:lattice", "fp16:lattice", "fp32:fluid", "fp64
 
 @pytest.fixture(scope="module")
 def bed_run(tmp_path_factory):
-    if _mpiexec() is None:
-        pytest.skip("mpiexec not found")
+    _require_mpi()
     return _per_spec(run_check(tmp_path_factory.mktemp("bed"), 2, "bed", *BED_SPECS))
 
 
@@ -370,7 +372,6 @@ def test_mpi_bed_the_precisions_differ(bed_run):
     assert bed_run["fp32:lattice"][0]["u_max_one_rank"] == bed_run["fp32:fluid"][0]["u_max_one_rank"]
 
 
-@needs_mpi
 @pytest.mark.parametrize("n, specs", [(2, ["fp32:lattice", "fp16:fluid"]), (3, ["fp32:lattice", "fp64:fluid"])])
 def test_mpi_ring_across_the_periodic_seam(tmp_path, n, specs):
     by = _per_spec(run_check(tmp_path, n, "ring", *specs))
@@ -419,7 +420,6 @@ def assert_sim_identical(d, n):
     assert len({r["results"][0]["ranks"]["k_m_s"] for r in d["ranks"]}) == 1
 
 
-@needs_mpi
 def test_mpi_simulation_default_bed_k_identical(tmp_path, packing_file):
     d = run_check(tmp_path, 2, "sim", packing_file)
     assert_sim_identical(d, 2)
@@ -427,7 +427,6 @@ def test_mpi_simulation_default_bed_k_identical(tmp_path, packing_file):
     assert x["ranks"]["pressure_drop_pa"] > 0  # pressure-driven: the planes' pressures from both blocks
 
 
-@needs_mpi
 def test_mpi_simulation_sphere_array_k_identical(tmp_path):
     """Fully periodic (the ranks a ring) and body-force driven, at the Simulation level."""
     n = 2
@@ -437,7 +436,6 @@ def test_mpi_simulation_sphere_array_k_identical(tmp_path):
     assert x["lattice_shape"][2] >= 2 * n and math.isnan(x["ranks"]["pressure_drop_pa"])  # body-force driven
 
 
-@needs_mpi
 @pytest.mark.parametrize("scene, overrides, why", [
     ("sphere_array_sc", ["domain.cells_per_diameter=8"], "partially saturated cells"),  # psm on a periodic z
     ("default", ["fluid.interpolation=quadratic", "domain.cells_per_diameter=5"], "quadratic"),
@@ -452,7 +450,6 @@ def test_mpi_simulation_refused_on_several_ranks(tmp_path, packing_file, scene, 
         assert "2 MPI ranks" in x["message"] and "one rank only" in x["message"] and why in x["message"]
 
 
-@needs_mpi
 def test_mpi_settling_sphere_follows_one_rank(tmp_path):
     """A moving grain (partially saturated cells and the DEM) in a closed box on two ranks: the force summed over
     the blocks moves every rank's copy of the grain alike, along one rank's trajectory.  (Not bit for bit: the
@@ -480,9 +477,8 @@ def _lbmdem():
 
 
 def _cli(tmp_path, n, *args, timeout=300):
-    pytest.importorskip("mpi4py")
-    if _lbmdem() is None:
-        pytest.skip("the lbmdem script is not installed")
+    _require_mpi()
+    assert _lbmdem() is not None, "the lbmdem script is not installed: pip install '.[test]'"
     scratch = Path(tmp_path) / "scratch"
     scratch.mkdir(exist_ok=True)
     cmd = [_mpiexec(), "-n", str(n), _lbmdem(), *args]
@@ -491,7 +487,6 @@ def _cli(tmp_path, n, *args, timeout=300):
     return p, scratch
 
 
-@needs_mpi
 def test_cli_two_ranks_k_equals_one_rank(tmp_path, packing_file):
     from warp_lbmdem.cli import main
 
@@ -514,7 +509,6 @@ def test_cli_two_ranks_k_equals_one_rank(tmp_path, packing_file):
     assert d2["steps"] == d1["steps"] == 200
 
 
-@needs_mpi
 def test_cli_two_ranks_refused_scene_exits_2(tmp_path):
     out = tmp_path / "refused"
     p, _ = _cli(tmp_path, 2, "run", "sphere_array_sc", "--out", str(out), "--set", "domain.cells_per_diameter=8")
@@ -523,7 +517,6 @@ def test_cli_two_ranks_refused_scene_exits_2(tmp_path):
     assert not out.exists()  # refused before anything was written
 
 
-@needs_mpi
 def test_cli_two_ranks_resume_of_a_one_rank_checkpoint_exits_2(tmp_path, packing_file):
     """A checkpoint holds the lattice of the rank count that wrote it: a one-rank run's, resumed on two ranks, is
     refused (exit 2) naming both counts, and the folder is left for a one-rank resume."""
@@ -545,7 +538,6 @@ def test_cli_two_ranks_resume_of_a_one_rank_checkpoint_exits_2(tmp_path, packing
     assert (out / "checkpoints" / "step_000000200.npz").exists()
 
 
-@needs_mpi
 def test_cli_two_ranks_resume_of_no_run_folder_exits_2(tmp_path):
     out = tmp_path / "resume"
     p, _ = _cli(tmp_path, 2, "run", "default", "--resume", "--out", str(out), timeout=120)
@@ -554,7 +546,6 @@ def test_cli_two_ranks_resume_of_no_run_folder_exits_2(tmp_path):
     assert not out.exists()
 
 
-@needs_mpi
 def test_cli_two_ranks_checkpoint_and_resume(tmp_path, packing_file):
     """Two ranks write a checkpoint per rank (checkpoints/ranks/) and rank 0 the one naming the rank count; a run
     stopped at step 100 and resumed on two ranks reaches the uninterrupted run's k exactly; a one-rank resume of it
