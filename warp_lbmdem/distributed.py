@@ -303,9 +303,7 @@ class HaloExchange:
         nx, ny, _ = m.shape
         a, b = self.slab.owned_local
         layer = nx * ny
-        host = values.numpy() if not self.cuda else None
-        if host is None:
-            host = values.numpy()
+        host = values.numpy()  # (the array itself on the CPU, a copy on CUDA: assigned back below)
         reqs, recvs = [], []
         for fc, (send_z, recv_z) in zip(self.faces, self._face_layers(a, b)):
             buf = np.empty(layer, dtype=host.dtype)
