@@ -11,7 +11,7 @@ for stage in "$@"; do
         > "$OUT/image512.json" 2> "$OUT/image512.err"; tail -2 "$OUT/image512.err"; cat "$OUT/image512.json" ;;
     e4)
       for c in ${E4_RUNS:-"9 0.53" "12 0.53" "16 0.55"}; do
-        timeout ${E4_S:-100} python3 scripts/ten_cate_e4.py $c --device cuda:0 2>&1 | grep -v "^Module\|^Warp\|^   " | tail -9
+        timeout ${E4_S:-100} python3 scripts/ten_cate.py $c --device cuda:0 2>&1 | grep -v "^Module\|^Warp\|^   " | tail -9
       done | tee "$OUT/e4.txt" ;;
     arrays)
       timeout ${ARR_S:-150} python3 scripts/cubic_arrays.py sc,bcc,fcc 0.027 16 --device cuda:0 2>&1 \

@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from warp_lbmdem import SceneError, StabilityError
-from warp_lbmdem.references import compare_settling_history, match_settling_experiment, settling_experiment
+from warp_lbmdem.references import (SETTLING_EXPERIMENTS, compare_settling_history, largest_settling_speed,
+                                   match_settling_experiment, settling_experiment)
 from warp_lbmdem.validation.cases_moving import (FLUIDIZATION_ONSET_TOL, SETTLING_DRAG_LAW_TOL, SETTLING_HISTORY_TOL,
                                                  SETTLING_MAX_TOL, SETTLING_QUICK, fluidization_overrides, quick_bed,
-                                                 run_settling)
+                                                 SETTLING_OILS, SETTLING_RE_QUICK_TOL, run_settling)
 from warp_lbmdem.scene import load_scene
 from warp_lbmdem.simulation import Simulation, settling_reference, terminal_velocity
 
@@ -53,8 +54,8 @@ def test_terminal_velocity_plateau_estimator():
 
 def test_settling_sphere_against_ten_cate_e4():
     """The settling scene reproduces ten Cate et al.'s (2002) experiment E4: at 6 cells/d the largest
-    speed before the floor within 3 % of the measured one and the measured history between 0.15 and
-    1.05 s within 5 % (mean and largest difference), the tolerances cases_moving.run_settling
+    speed (from the displacement) within 3 % of their measured u_max and the measured history between
+    0.15 and 1.05 s within 5 % (mean and largest difference), the tolerances cases_moving.run_settling
     explains; the drag law is reported as the secondary check."""
     sim, res = run_settling(quick=True)
     assert sim.dem_substeps >= 1
@@ -77,20 +78,77 @@ def test_settling_sphere_against_ten_cate_e4():
     assert c["dem_steps"] == c["fluid_steps"] * sim.dem_substeps
 
 
+@pytest.mark.slow
+def test_settling_sphere_in_ten_cates_other_oils():
+    """The same sphere in E1-E3's oils (Re 1.5, 4.1, 11.6) at 6 cells/d: the largest speed within the
+    10 % the quick validate case allows of each experiment's u_max (measured +5.3 / +7.2 / +3.9 %;
+    within 3 % from 12 cells/d, docs/accuracy.md), and E1 compared with both of its digitised records."""
+    for ex in SETTLING_OILS:
+        sim, res = run_settling(quick=True, experiment=ex)
+        e = res.extra["experiment"]
+        assert e["experiment"] == f"ten_cate_2002_{ex}"
+        assert abs(e["max_velocity_error"]) < SETTLING_RE_QUICK_TOL, (ex, e)
+        assert sim.scene.domain.cells_per_diameter == 6
+        assert ("trajectory_speed_error" in e) == (ex == "E1") and ("history_mean_error" in e) == (ex == "E1")
+
+
 def test_settling_history_comparison_arithmetic():
-    """compare_settling_history on a hand-made history: 2 % faster everywhere reads +2 % (mean and
-    largest speed) and a largest difference of 2 % of the experiment's largest speed; a run that stops
-    before the window's end is not compared."""
+    """compare_settling_history on a hand-made history: 2 % faster than E4's record everywhere reads
+    +2 % (the mean) and a largest difference of 2 % of the record's largest speed over u_max; the
+    largest speed is the displacement's, against Table 2's u_max; a run that stops before the window's
+    end is not compared."""
     exp = settling_experiment("ten_cate_2002_E4")
     t = np.linspace(0.0, 1.08, 500)
     w = 1.02 * np.interp(t, exp["t_s"], exp["velocity_m_s"])
-    c = compare_settling_history(t, w, exp)
+    c = compare_settling_history(t, w, exp)  # no gap given: integrated from the release
+    sel = (exp["t_s"] > 0.15) & (exp["t_s"] < 1.05)
     assert c["history_mean_error"] == pytest.approx(0.02, abs=1e-3)
-    assert c["max_velocity_error"] == pytest.approx(0.02, abs=2e-3)
-    assert c["history_largest_difference"] == pytest.approx(0.02, abs=2e-3)
+    assert c["history_largest_difference"] == pytest.approx(0.02 * exp["velocity_m_s"][sel].max() / 0.12224, abs=2e-3)
+    assert c["experiment_max_velocity_m_s"] == 0.12224
+    assert c["max_velocity_m_s"] == pytest.approx(1.02 * 0.12315, rel=3e-3)  # the record's plateau, 2 % up
     assert compare_settling_history(t[t < 1.0], w[t < 1.0], exp) is None
     assert match_settling_experiment(0.015, 1120.0, 960.0, 0.058 / 960.0, (0.1, 0.1, 0.16), 0.1275) == "ten_cate_2002_E4"
-    assert match_settling_experiment(0.015, 1120.0, 962.0, 1.175e-4, (0.1, 0.1, 0.16), 0.1275) is None
+    assert match_settling_experiment(0.015, 1120.0, 962.0, 1.175e-4, (0.12, 0.12, 0.2), 0.16125) is None  # SETTLING_QUICK
+    for n, rho, mu in ((1, 970.0, 0.373), (2, 965.0, 0.212), (3, 962.0, 0.113)):
+        assert match_settling_experiment(0.015, 1120.0, rho, mu / rho, (0.1, 0.1, 0.16), 0.1275) == f"ten_cate_2002_E{n}"
+
+
+def test_largest_settling_speed_reads_the_displacement_not_the_ripple():
+    """The sampled speed of a PSM sphere ripples as it crosses cells; the largest speed is read from
+    the displacement over 0.1 s, so a steady 3.6 cm/s fall with a ±3 % ripple of 20 ms period reads
+    3.6 cm/s to 0.3 % (the raw samples' largest is 3 % high); only while more than a diameter above the
+    floor, and None when the fall did not come that close (its largest speed may be ahead)."""
+    d, v0 = 0.015, 0.036
+    t = np.arange(0.0, 3.3, 0.001)
+    w = v0 * np.minimum(1.0, t / 0.3) * (1.0 + 0.03 * np.sin(2 * np.pi * t / 0.02))
+    gap = 0.12 - np.concatenate([[0.0], np.cumsum(np.diff(t) * 0.5 * (w[1:] + w[:-1]))])
+    assert w.max() > 1.025 * v0
+    assert largest_settling_speed(t, gap, d) == pytest.approx(v0, rel=3e-3)
+    assert largest_settling_speed(t[t < 1.0], gap[t < 1.0], d) is None
+    # E2 and E3 have u_max only: compared on the largest speed alone
+    e2 = settling_experiment("ten_cate_2002_E2")
+    c = compare_settling_history(t, 0.05718 / v0 * w, e2, gap_m=0.12 - 0.05718 / v0 * (0.12 - gap))
+    assert c["max_velocity_error"] == pytest.approx(0.0, abs=3e-3) and "history_mean_error" not in c
+
+
+def test_ten_cate_e1_records_and_trajectory_comparison():
+    """E1 carries two digitised records: its velocities (plateau 3.76 cm/s, 4.6 % above Table 2's
+    u_max 3.599) integrate to more than the 8 d there were to fall, its positions (8.0 d to the floor)
+    to 3.46 cm/s; a run that follows the position record reads a trajectory error of zero."""
+    e = settling_experiment("ten_cate_2002_E1")
+    assert e["max_velocity_m_s"] == SETTLING_EXPERIMENTS["ten_cate_2002_E1"]["max_velocity_m_s"] == 0.035986
+    te, ve = e["t_s"], e["velocity_m_s"]
+    fall = np.sum(np.diff(te) * 0.5 * (ve[1:] + ve[:-1]))
+    assert fall > 8.5 * 0.015  # the velocity record's known inconsistency (references.SETTLING_EXPERIMENTS)
+    assert e["gap_m"][0] == pytest.approx(8.0 * 0.015, rel=0.01) and e["gap_m"][-1] < 0.1 * 0.015
+    t = np.linspace(0.0, 3.3, 700)
+    gap = np.interp(t, np.concatenate([[0.0], e["position_t_s"]]), np.concatenate([[0.12], e["gap_m"]]))
+    w = np.interp(t, te, ve)
+    c = compare_settling_history(t, w, e, gap_m=gap)
+    assert c["trajectory_speed_error"] == pytest.approx(0.0, abs=1e-3)  # (the test grid re-samples the record)
+    assert c["trajectory_largest_difference_d"] < 0.01
+    assert c["experiment_trajectory_speed_m_s"] == pytest.approx(0.0341, rel=0.01)
+    assert c["history_mean_error"] == pytest.approx(0.0, abs=1e-3) and c["window_s"] == [0.15, 2.5]
 
 
 def test_fast_particle_is_loud_unless_allowed():

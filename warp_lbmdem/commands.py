@@ -89,10 +89,10 @@ def _run_scene_kind(args, scene, out, comm):
         ex = results.extra
         e = ex.get("experiment")
         if e is not None:  # the scene reproduces a measured experiment: that is the reference
+            hist = (f"   velocity history {e['window_s'][0]:g}-{e['window_s'][1]:g} s: mean {e['history_mean_error']:+.1%}, "
+                    f"largest difference {e['history_largest_difference']:.1%}" if "history_mean_error" in e else "")
             echo(f"largest settling speed = {e['max_velocity_m_s']:.4g} m/s   experiment = "
-                  f"{e['experiment_max_velocity_m_s']:.4g} m/s ({e['max_velocity_error']:+.1%})   velocity history "
-                  f"{e['window_s'][0]:g}-{e['window_s'][1]:g} s: mean {e['history_mean_error']:+.1%}, largest "
-                  f"difference {e['history_largest_difference']:.1%}   ({e['experiment']})")
+                  f"{e['experiment_max_velocity_m_s']:.4g} m/s ({e['max_velocity_error']:+.1%}){hist}   ({e['experiment']})")
         echo(f"terminal velocity = {ex.get('terminal_velocity_m_s', float('nan')):.4g} m/s   drag law = "
               f"{ex.get('reference_velocity_m_s', float('nan')):.4g} m/s   Re = {ex.get('terminal_reynolds', results.reynolds):.3g}"
               f"   ({results.wall_time_s:.1f} s on {results.device})")

@@ -1,7 +1,7 @@
 """Closed-form references a run reports beside what it measures: the mass-median diameter of a
 grading, Carman–Kozeny's k, a settling sphere's drag-law terminal velocity with its wall factor, and
-the terminal (plateau) speed read from a sampled fall, a measured settling experiment (ten Cate
-et al. 2002, E4) with the comparison of a run's velocity history against it, and the dilute Stokes
+the terminal (plateau) speed read from a sampled fall, the measured settling experiments of ten
+Cate et al. (2002), E1-E4, with the comparison of a run's fall against them, and the dilute Stokes
 drag of simple, body- and face-centred cubic sphere arrays (Hasimoto 1959; Sangani & Acrivos 1982)
 with the lattice constants computed here by Ewald summation."""
 
@@ -14,35 +14,72 @@ from .units import G
 
 __all__ = ["mass_median_diameter", "carman_kozeny_k", "array_cell_edge", "array_drag_coefficient",
            "settling_reference", "terminal_velocity", "cubic_array_constant", "dilute_array_drag",
-           "SETTLING_EXPERIMENTS", "settling_experiment", "match_settling_experiment", "compare_settling_history"]
+           "SETTLING_EXPERIMENTS", "settling_experiment", "match_settling_experiment", "largest_settling_speed",
+           "compare_settling_history"]
 
 _DATA = Path(__file__).resolve().parent / "data"
 
 # Measured settling experiments a settling_sphere scene is compared with when it reproduces one
-# (sphere, fluid, box and release height within match_settling_experiment's tolerance).  The
-# history is the sphere's measured vertical velocity; "window_s" is the span compared (after the
-# first samples, before the floor: the sphere meets the floor at "floor_time_s").
+# (sphere, fluid, box and release height within match_settling_experiment's tolerance): ten Cate et
+# al. (2002), Phys. Fluids 14, 4012, experiments E1-E4, one sphere (d = 15 mm, 1120 kg/m³) released
+# at rest 120 mm (8 d) above the floor of a 100 × 100 × 160 mm box, in four silicone oils.
+# "max_velocity_m_s" is the largest settling speed the paper's Table 2 gives (u_max; the figures as
+# waLBerla's SettlingSphere benchmark quotes them).  Where a digitised history is at hand ("file": the
+# sphere's measured vertical velocity; "position_file": its gap to the floor), "window_s" is the span
+# it is compared over (after the first samples, before the floor).
+_TEN_CATE_BOX = {"diameter_m": 0.015, "solid_density_kg_m3": 1120.0, "box_m": (0.100, 0.100, 0.160),
+                 "release_height_m": 0.1275}
 SETTLING_EXPERIMENTS = {
-    "ten_cate_2002_E4": {
-        "file": "ten_cate_2002_E4.csv",
-        "source": "ten Cate et al. (2002) experiment E4, measured velocity history (digitised by the Lethe project)",
-        "diameter_m": 0.015, "solid_density_kg_m3": 1120.0, "fluid_density_kg_m3": 960.0,
-        "dynamic_viscosity_pa_s": 0.058, "box_m": (0.100, 0.100, 0.160), "release_height_m": 0.1275,
-        "floor_time_s": 1.09, "window_s": (0.15, 1.05),
-    },
+    "ten_cate_2002_E1": dict(
+        _TEN_CATE_BOX, fluid_density_kg_m3=970.0, dynamic_viscosity_pa_s=0.373, max_velocity_m_s=0.035986,
+        source="ten Cate et al. (2002) experiment E1 (Re 1.5): u_max of their Table 2; velocity and position "
+               "histories digitised by the SedFoam project",
+        # The two digitised records disagree with each other and with u_max: the velocities plateau at
+        # 3.76 cm/s (+4.6 % on u_max) and integrate to a fall of 8.6 d by 3.5 s where 8.0 d were there to
+        # fall; the positions give 3.46 cm/s (−3.9 %).  They are compared and reported, and only u_max is
+        # checked (validation.cases_moving).  The window ends at 2.5 s, more than 2 d above the floor in
+        # both records, because the records place the slowing near the floor in time only to ~0.3 s.
+        file="ten_cate_2002_E1.csv", position_file="ten_cate_2002_E1_position.csv",
+        floor_time_s=4.1, window_s=(0.15, 2.5)),
+    "ten_cate_2002_E2": dict(
+        _TEN_CATE_BOX, fluid_density_kg_m3=965.0, dynamic_viscosity_pa_s=0.212, max_velocity_m_s=0.05718,
+        source="ten Cate et al. (2002) experiment E2 (Re 4.1): u_max of their Table 2"),
+    "ten_cate_2002_E3": dict(
+        _TEN_CATE_BOX, fluid_density_kg_m3=962.0, dynamic_viscosity_pa_s=0.113, max_velocity_m_s=0.087269,
+        source="ten Cate et al. (2002) experiment E3 (Re 11.6): u_max of their Table 2"),
+    "ten_cate_2002_E4": dict(
+        _TEN_CATE_BOX, fluid_density_kg_m3=960.0, dynamic_viscosity_pa_s=0.058, max_velocity_m_s=0.12224,
+        source="ten Cate et al. (2002) experiment E4 (Re 32): u_max of their Table 2; velocity history "
+               "digitised by the Lethe project",
+        file="ten_cate_2002_E4.csv", floor_time_s=1.09, window_s=(0.15, 1.05)),
 }
+# the largest speed is read from the sphere's displacement over this span (s), so that the ripple of
+# its sampled velocity as it crosses lattice cells (about 1.4 % at 6-9 cells/d) does not lift it
+SETTLING_MAX_SPAN_S = 0.1
+# and only while the sphere is more than this many diameters above the floor, which slows it nearer
+SETTLING_MAX_GAP_D = 1.0
 
 
 def settling_experiment(name="ten_cate_2002_E4"):
-    """One entry of SETTLING_EXPERIMENTS with its history: ``t_s`` and ``velocity_m_s`` (downward
-    positive, m/s), read from warp_lbmdem/data."""
+    """One entry of SETTLING_EXPERIMENTS, with its digitised history where it has one: ``t_s`` and
+    ``velocity_m_s`` (downward positive, m/s), and ``position_t_s`` and ``gap_m`` (the sphere's lowest
+    point above the floor), read from warp_lbmdem/data."""
     exp = dict(SETTLING_EXPERIMENTS[name])
-    rows = [ln for ln in (_DATA / exp["file"]).read_text().splitlines() if ln.strip() and not ln.startswith("#")]
-    data = np.array([[float(x) for x in ln.split(",")] for ln in rows[1:]])  # rows[0]: the header
     exp["name"] = name
-    exp["t_s"] = data[:, 0]
-    exp["velocity_m_s"] = -data[:, 1] / 100.0  # the file: cm/s, downward negative
+    if "file" in exp:
+        data = _read_csv(exp["file"])
+        exp["t_s"] = data[:, 0]
+        exp["velocity_m_s"] = -data[:, 1] / 100.0  # the file: cm/s, downward negative
+    if "position_file" in exp:  # a measured trajectory: the gap to the floor in diameters
+        pos = _read_csv(exp["position_file"])
+        exp["position_t_s"] = pos[:, 0]
+        exp["gap_m"] = pos[:, 1] * exp["diameter_m"]
     return exp
+
+
+def _read_csv(file):
+    rows = [ln for ln in (_DATA / file).read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    return np.array([[float(x) for x in ln.split(",")] for ln in rows[1:]])  # rows[0]: the header
 
 
 def match_settling_experiment(d, rho_s, rho_f, nu, box_m, release_height_m, rtol=0.005):
@@ -56,27 +93,71 @@ def match_settling_experiment(d, rho_s, rho_f, nu, box_m, release_height_m, rtol
     return None
 
 
-def compare_settling_history(t_s, velocity_m_s, exp):
-    """A run's settling history (times ``t_s`` after the release, downward speed ``velocity_m_s``)
-    against a measured one (``settling_experiment``) over its window: the largest speed before the
-    window's end against the experiment's, the mean of model / experiment − 1 at the experiment's
-    samples in the window, and the largest difference there as a fraction of the experiment's largest
-    speed.  None if the run does not cover the window."""
+def largest_settling_speed(t_s, gap_m, diameter_m, span_s=SETTLING_MAX_SPAN_S, min_gap_d=SETTLING_MAX_GAP_D):
+    """The largest settling speed of a fall sampled at times ``t_s`` with the sphere's gap to the floor
+    ``gap_m``: the displacement over ``span_s`` (a central difference of the gap), taken while the gap
+    exceeds ``min_gap_d`` diameters.  None if the fall never came that close to the floor (the largest
+    speed may then still be ahead)."""
+    t = np.asarray(t_s, dtype=float)
+    g = np.asarray(gap_m, dtype=float)
+    if t.size < 3 or g.min() > min_gap_d * diameter_m:
+        return None
+    dt = float(np.median(np.diff(t)))
+    k = max(1, int(round(0.5 * span_s / dt)))
+    if t.size <= 2 * k:
+        return None
+    v = -(g[2 * k:] - g[:-2 * k]) / (t[2 * k:] - t[:-2 * k])
+    keep = g[k:-k] > min_gap_d * diameter_m
+    return float(v[keep].max()) if keep.any() else None
+
+
+def compare_settling_history(t_s, velocity_m_s, exp, gap_m=None):
+    """A run's fall (times ``t_s`` after the release, downward speed ``velocity_m_s``, and the sphere's
+    gap to the floor ``gap_m``, its lowest point above the floor) against a measured experiment
+    (``settling_experiment``).
+
+    The largest speed (``largest_settling_speed``: from the displacement, while more than a diameter
+    above the floor) against the experiment's u_max; None if the run did not come within a diameter of
+    the floor.  Where the experiment has a velocity history: over its window, the mean of model /
+    experiment − 1 at the experiment's samples and the largest difference there as a fraction of u_max
+    (None if the run does not cover the window).  Where it has a trajectory too: the largest difference
+    of the gaps at the trajectory's samples in the window (in diameters), and the mean speed of a straight
+    line through those samples (the run's gaps at the same times against the experiment's)."""
     t = np.asarray(t_s, dtype=float)
     w = np.asarray(velocity_m_s, dtype=float)
-    te, ve = exp["t_s"], exp["velocity_m_s"]
-    a, b = exp["window_s"]
-    if t.size < 2 or t[-1] < b:
+    if t.size < 3:
         return None
-    sel = (te > a) & (te < b)
-    wi = np.interp(te[sel], t, w)
-    v_max, v_max_exp = float(w[t < b].max()), float(ve[te < b].max())
-    return {"experiment": exp["name"], "experiment_source": exp["source"], "window_s": [a, b],
-            "max_velocity_m_s": v_max, "experiment_max_velocity_m_s": v_max_exp,
-            "max_velocity_error": v_max / v_max_exp - 1.0,
-            "history_mean_error": float(np.mean(wi / ve[sel] - 1.0)),
-            "history_largest_difference": float(np.max(np.abs(wi - ve[sel])) / v_max_exp),
-            "samples_compared": int(sel.sum())}
+    d = exp["diameter_m"]
+    if gap_m is None:  # the gap from the speed, released at the experiment's height
+        gap_m = exp["release_height_m"] - 0.5 * d - np.concatenate([[0.0], np.cumsum(np.diff(t) * 0.5 * (w[1:] + w[:-1]))])
+    g = np.asarray(gap_m, dtype=float)
+    v_max = largest_settling_speed(t, g, d)
+    if v_max is None:
+        return None
+    v_ref = exp["max_velocity_m_s"]
+    out = {"experiment": exp["name"], "experiment_source": exp["source"],
+           "max_velocity_m_s": v_max, "experiment_max_velocity_m_s": v_ref, "max_velocity_error": v_max / v_ref - 1.0,
+           "max_velocity_rule": f"displacement over {SETTLING_MAX_SPAN_S:g} s, gap > {SETTLING_MAX_GAP_D:g} d"}
+    if "t_s" in exp:
+        te, ve = exp["t_s"], exp["velocity_m_s"]
+        a, b = exp["window_s"]
+        if t[-1] < b:
+            return None
+        sel = (te > a) & (te < b)
+        wi = np.interp(te[sel], t, w)
+        out.update({"window_s": [a, b], "history_max_velocity_m_s": float(ve[te < b].max()),
+                    "history_mean_error": float(np.mean(wi / ve[sel] - 1.0)),
+                    "history_largest_difference": float(np.max(np.abs(wi - ve[sel])) / v_ref),
+                    "samples_compared": int(sel.sum())})
+        if "gap_m" in exp:
+            tp, gp = exp["position_t_s"], exp["gap_m"]
+            sp = (tp > a) & (tp < b)
+            gi = np.interp(tp[sp], t, g)
+            s_run, s_exp = -np.polyfit(tp[sp], gi, 1)[0], -np.polyfit(tp[sp], gp[sp], 1)[0]
+            out.update({"trajectory_largest_difference_d": float(np.max(np.abs(gi - gp[sp])) / d),
+                        "trajectory_speed_m_s": float(s_run), "experiment_trajectory_speed_m_s": float(s_exp),
+                        "trajectory_speed_error": float(s_run / s_exp - 1.0), "trajectory_samples": int(sp.sum())})
+    return out
 
 
 def mass_median_diameter(d):

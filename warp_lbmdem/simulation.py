@@ -1184,7 +1184,8 @@ class Simulation:
                                          release[2] if release is not None else None)
         if name is not None:  # the scene reproduces a measured experiment: its history is the primary reference
             cmp = compare_settling_history(np.asarray(h["step"], dtype=float) * self.units.dt, -w,
-                                           settling_experiment(name))
+                                           settling_experiment(name),
+                                           gap_m=np.asarray(h["height_m"], dtype=float) - sc.particles.radius_m)
             if cmp is not None:
                 out["experiment"] = cmp
         return out

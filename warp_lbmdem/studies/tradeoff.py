@@ -280,8 +280,9 @@ def run_tradeoff(scene, sweeps, device=None, overrides=None, one_at_a_time=False
                     row["settling_max_m_s"] = e["max_velocity_m_s"]
                     row["settling_experiment_m_s"] = e["experiment_max_velocity_m_s"]
                     row["settling_experiment"] = e["experiment"]
-                    row["history_mean_error"] = e["history_mean_error"]
-                    row["history_largest_difference"] = e["history_largest_difference"]
+                    if "history_mean_error" in e:  # the experiment has a measured history
+                        row["history_mean_error"] = e["history_mean_error"]
+                        row["history_largest_difference"] = e["history_largest_difference"]
                 res.converged = True  # the sphere runs until max_steps by design
             row.update(k_m_s=res.k_m_s, wall_time_s=res.wall_time_s, steps=res.steps, converged=res.converged,
                        mach=res.mach, lattice_shape="x".join(str(v) for v in res.extra.get("lattice_shape", [])),

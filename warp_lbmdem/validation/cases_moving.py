@@ -3,13 +3,15 @@
 Used by ``lbmdem validate`` (registered below) and by ``tests/test_coupled.py``.
 """
 
+import math
 from functools import lru_cache
 
 from ..scene import load_scene
 from ..simulation import Simulation
+from ..units import LatticeUnits
 from . import case, row
 
-__all__ = ["SETTLING_QUICK", "SETTLING_E4_QUICK", "run_settling", "fluidization_overrides", "run_fluidization", "quick_bed"]
+__all__ = ["SETTLING_QUICK", "SETTLING_E4_QUICK", "SETTLING_OILS", "run_settling", "fluidization_overrides", "run_fluidization", "quick_bed"]
 
 # A mechanism box for tests (voxelisation, graphs, resume, stability guards), not a validation: ten
 # Cate et al.'s (2002) E3 sphere and oil (d = 15 mm, ρ_s = 1120, ρ_f = 962, ν = 1.175e-4 m²/s,
@@ -24,6 +26,20 @@ SETTLING_QUICK = ["domain.size_m=[0.12,0.12,0.2]", "domain.cells_per_diameter=6"
 
 # the settling case: the scene (ten Cate et al.'s E4 in their box) at 6 cells/d (quick) or its 9
 SETTLING_E4_QUICK = ["domain.cells_per_diameter=6", "run.max_steps=1500"]
+# ten Cate et al.'s E1-E3 (Re 1.5, 4.1, 11.6): the scene (E4) with the experiment's oil, a τ that keeps
+# Ma < 0.1 from 6 cells/d up (E4's 0.53 would take 2-40 times the steps), and the fall time the run
+# needs (s) to come within a diameter of the floor, where their largest speed is read; E1's also covers
+# its history's window (references.SETTLING_EXPERIMENTS)
+SETTLING_OILS = {
+    "E1": (["fluid.density_kg_m3=970", "fluid.dynamic_viscosity_pa_s=0.373", "fluid.tau=1.0"], 3.2),
+    "E2": (["fluid.density_kg_m3=965", "fluid.dynamic_viscosity_pa_s=0.212", "fluid.tau=0.7"], 2.6),
+    "E3": (["fluid.density_kg_m3=962", "fluid.dynamic_viscosity_pa_s=0.113", "fluid.tau=0.58"], 1.8),
+}
+# (the τ of each gives Ma ≈ 0.05 at 9 cells/d, as E4's 0.53 does.)  The case settling_sphere_re runs
+# them at 6 cells/d with --quick, checked against the 10 % a coarse run gives (docs/accuracy.md), and
+# at 12 cells/d in full, against the issue's 3 %
+SETTLING_RE_QUICK_TOL = 0.10
+SETTLING_RE_FULL_CPD = 12
 # tolerances: the issue's targets against the experiment (largest speed 3 %, history 5 %); the drag
 # law is a secondary check (it is not a measurement in this box: the correlation reads 13-20 % below
 # ten Cate's measured speeds)
@@ -34,19 +50,34 @@ SETTLING_DRAG_LAW_TOL = 0.20
 FLUIDIZATION_ONSET_TOL = 0.05
 
 
-def run_settling(quick=True, device=None, precision=None, extra=()):
+def run_settling(quick=True, device=None, precision=None, extra=(), experiment="E4"):
     """Run the settling scene (ten Cate et al. 2002, E4); returns (Simulation, Results).
 
-    Primary reference: E4's measured velocity history (``results.extra["experiment"]``): the largest
-    speed before the floor within 3 %, the history between 0.15 and 1.05 s within 5 % (mean and
-    largest difference).  Secondary: the terminal velocity against Schiller–Naumann drag times the
+    Primary reference: E4's measurements (``results.extra["experiment"]``): the largest speed (from
+    the displacement, more than a diameter above the floor) within 3 % of their Table 2's u_max, the
+    digitised history between 0.15 and 1.05 s within 5 % (mean and largest difference).  Secondary: the terminal velocity against Schiller–Naumann drag times the
     Di Felice (1996) wall factor (a tube correlation applied to the square box), within 20 %.
     The scene uses Noble–Torczynski's B(ε, τ) and Ω^s (``psm_omega = "source"``) with the virtual
     mass C_v = 1; measured on the CPU (docs/accuracy.md, "Moving grains against an experiment").
+
+    ``experiment="E1"``, ``"E2"`` or ``"E3"``: the same sphere, box and release in that experiment's oil
+    (``SETTLING_OILS``), at 9 cells/d (6 with ``quick``), run until it is within a diameter of the floor;
+    compared with the experiment's u_max (E1's digitised histories are compared too, over 0.15-2.5 s).
     """
-    ov = list(SETTLING_E4_QUICK if quick else []) + list(extra)
+    if experiment in SETTLING_OILS:
+        oil, t_fall = SETTLING_OILS[experiment]
+        ov = oil + ["run.output_frames=0"] + ["domain.cells_per_diameter=6"] * bool(quick) + list(extra)
+    elif experiment == "E4":
+        ov = list(SETTLING_E4_QUICK if quick else []) + list(extra)
+    else:
+        raise ValueError(f"experiment must be one of E1, E2, E3, E4, got {experiment!r}")
     if precision:
         ov.append(f"fluid.precision={precision}")
+    if experiment in SETTLING_OILS:  # the steps that cover the fall, from the lattice's time step
+        sc = load_scene("settling_sphere", overrides=ov)
+        u = LatticeUnits.from_grain(2.0 * sc.particles.radius_m, sc.domain.cells_per_diameter,
+                                    nu=sc.fluid.kinematic_viscosity_m2_s, tau=sc.fluid.tau)
+        ov.append(f"run.max_steps={math.ceil(t_fall / u.dt)}")
     sim = Simulation(load_scene("settling_sphere", overrides=ov), device=device)
     return sim, sim.run()
 
@@ -98,27 +129,49 @@ def run_fluidization(quick=True, device=None, precision=None, packing=None):
 @case("settling_sphere", "coupling", "sphere settling in a closed box vs ten Cate et al.'s measured E4 history",
       heavy=True)
 def _settling_case(quick, device, precision):
-    sim, res = run_settling(quick, device, precision)
+    return _settling_rows("settling_sphere", *run_settling(quick, device, precision), device)
+
+
+@case("settling_sphere_re", "coupling", "the same sphere in ten Cate et al.'s other oils (E1-E3, Re 1.5-11.6) vs "
+      "their measured largest speeds", heavy=True)
+def _settling_re_case(quick, device, precision):
+    rows = []
+    for ex in SETTLING_OILS:
+        sim, res = run_settling(quick, device, precision, experiment=ex,
+                                extra=[] if quick else [f"domain.cells_per_diameter={SETTLING_RE_FULL_CPD}"])
+        e = res.extra.get("experiment")
+        if e is None:
+            raise RuntimeError(f"the {ex} run did not come within a diameter of the floor ({res.steps} steps)")
+        rows.append(row(f"settling_sphere_{ex}", f"largest settling speed ({e['max_velocity_rule']}) (m/s)",
+                        e["max_velocity_m_s"], e["experiment_max_velocity_m_s"], e["experiment_source"],
+                        SETTLING_RE_QUICK_TOL if quick else SETTLING_MAX_TOL,
+                        device=device, settings=f"{sim.scene.domain.cells_per_diameter} cells/d, tau {sim.scene.fluid.tau:g}, "
+                                                 f"box {sim.shape}, Re {res.extra['terminal_reynolds']:.3g}"))
+    return rows
+
+
+def _settling_rows(name, sim, res, device):
     ex = res.extra
     e = ex.get("experiment")
     settings = f"{sim.scene.domain.cells_per_diameter} cells/d, box {sim.shape}, Re {ex['terminal_reynolds']:.3g}"
     if e is None:
-        raise RuntimeError("the settling run did not cover the experiment's window (it stopped before "
-                           f"t = 1.05 s: {res.steps} steps)")
+        raise RuntimeError("the settling run did not cover an experiment's window (it stopped after "
+                           f"{res.steps} steps, or the scene reproduces no measured experiment)")
     src = e["experiment_source"]
     window = f"{e['window_s'][0]:g}-{e['window_s'][1]:g} s"
-    return [row("settling_sphere", "largest settling speed before the floor (m/s)", e["max_velocity_m_s"],
+    rows = [row(name, f"largest settling speed ({e['max_velocity_rule']}) (m/s)", e["max_velocity_m_s"],
                 e["experiment_max_velocity_m_s"], src, SETTLING_MAX_TOL, device=device, settings=settings),
-            row("settling_sphere", f"velocity history {window}: mean of model / experiment - 1",
+            row(name, f"velocity history {window}: mean of model / experiment - 1",
                 e["history_mean_error"], 0.0, src, SETTLING_HISTORY_TOL, absolute=True, device=device,
                 settings=settings),
-            row("settling_sphere", f"velocity history {window}: largest difference / experiment's largest speed",
+            row(name, f"velocity history {window}: largest difference / experiment's largest speed",
                 e["history_largest_difference"], 0.0, src, SETTLING_HISTORY_TOL, absolute=True, device=device,
-                settings=settings),
-            row("settling_sphere", "terminal velocity (m/s)",
-                ex["terminal_velocity_m_s"], ex["reference_velocity_m_s"], ex["reference_source"],
-                SETTLING_DRAG_LAW_TOL, device=device, settings=settings,
-                note="secondary check: a drag correlation, not a measurement in this box")]
+                settings=settings)]
+    rows.append(row(name, "terminal velocity (m/s)",
+                    ex["terminal_velocity_m_s"], ex["reference_velocity_m_s"], ex["reference_source"],
+                    SETTLING_DRAG_LAW_TOL, device=device, settings=settings,
+                    note="secondary check: a drag correlation, not a measurement in this box"))
+    return rows
 
 
 @case("fluidization_onset", "coupling", "upward seepage: onset gradient vs Terzaghi i_c", heavy=True)
