@@ -164,7 +164,7 @@ def _settling_rows(name, sim, res, device):
             row(name, f"velocity history {window}: mean of model / experiment - 1",
                 e["history_mean_error"], 0.0, src, SETTLING_HISTORY_TOL, absolute=True, device=device,
                 settings=settings),
-            row(name, f"velocity history {window}: largest difference / experiment's largest speed",
+            row(name, f"velocity history {window}: largest difference / measured u_max",
                 e["history_largest_difference"], 0.0, src, SETTLING_HISTORY_TOL, absolute=True, device=device,
                 settings=settings)]
     rows.append(row(name, "terminal velocity (m/s)",
