@@ -106,7 +106,12 @@ def test_settling_history_comparison_arithmetic():
     assert c["history_largest_difference"] == pytest.approx(0.02 * exp["velocity_m_s"][sel].max() / 0.12224, abs=2e-3)
     assert c["experiment_max_velocity_m_s"] == 0.12224
     assert c["max_velocity_m_s"] == pytest.approx(1.02 * 0.12315, rel=3e-3)  # the record's plateau, 2 % up
-    assert compare_settling_history(t[t < 1.0], w[t < 1.0], exp) is None
+    assert compare_settling_history(t[t < 1.0], w[t < 1.0], exp) is None  # never within 1 d of the floor
+    # a fast run reaching the floor before the window's end keeps its largest speed, without the history
+    fast = compare_settling_history(t / 1.05, w * 1.05, exp)
+    assert fast["history_covered"] is False and "history_mean_error" not in fast
+    assert fast["max_velocity_m_s"] == pytest.approx(1.05 * 1.02 * 0.12315, rel=3e-3)
+    assert c["history_covered"] is True
     assert match_settling_experiment(0.015, 1120.0, 960.0, 0.058 / 960.0, (0.1, 0.1, 0.16), 0.1275) == "ten_cate_2002_E4"
     assert match_settling_experiment(0.015, 1120.0, 962.0, 1.175e-4, (0.12, 0.12, 0.2), 0.16125) is None  # SETTLING_QUICK
     for n, rho, mu in ((1, 970.0, 0.373), (2, 965.0, 0.212), (3, 962.0, 0.113)):
@@ -125,6 +130,15 @@ def test_largest_settling_speed_reads_the_displacement_not_the_ripple():
     assert w.max() > 1.025 * v0
     assert largest_settling_speed(t, gap, d) == pytest.approx(v0, rel=3e-3)
     assert largest_settling_speed(t[t < 1.0], gap[t < 1.0], d) is None
+    # a fall still gaining speed near the floor: the speed whose whole span is above one diameter
+    wr = 0.01 + 0.01 * t
+    gr = 0.05 - np.concatenate([[0.0], np.cumsum(np.diff(t) * 0.5 * (wr[1:] + wr[:-1]))])
+    t1 = t[np.searchsorted(-gr, -d) - 1]  # the last sample above 1 d
+    assert largest_settling_speed(t, gr, d) == pytest.approx(0.01 + 0.01 * (t1 - 0.05), rel=2e-3)
+    # uneven sampling (1 ms, then 20 ms): the span is 0.1 s of time, not a count of samples
+    tu = np.concatenate([np.arange(0.0, 1.0, 0.001), np.arange(1.0, 3.3, 0.02)])
+    gu = np.interp(tu, t, gap)
+    assert largest_settling_speed(tu, gu, d) == pytest.approx(v0, rel=5e-3)
     # E2 and E3 have u_max only: compared on the largest speed alone
     e2 = settling_experiment("ten_cate_2002_E2")
     c = compare_settling_history(t, 0.05718 / v0 * w, e2, gap_m=0.12 - 0.05718 / v0 * (0.12 - gap))
@@ -149,6 +163,12 @@ def test_ten_cate_e1_records_and_trajectory_comparison():
     assert c["trajectory_largest_difference_d"] < 0.01
     assert c["experiment_trajectory_speed_m_s"] == pytest.approx(0.0341, rel=0.01)
     assert c["history_mean_error"] == pytest.approx(0.0, abs=1e-3) and c["window_s"] == [0.15, 2.5]
+    # a run falling 3 % faster than the position record, 2 % slower than the velocity record
+    fall = 0.12 - gap
+    c3 = compare_settling_history(t, 0.98 * w, e, gap_m=0.12 - 1.03 * fall)
+    assert c3["trajectory_speed_error"] == pytest.approx(0.03, abs=1e-3)
+    assert c3["trajectory_largest_difference_d"] == pytest.approx(0.03 * np.interp(2.4414, t, fall) / 0.015, rel=0.02)
+    assert c3["history_mean_error"] == pytest.approx(-0.02, abs=1e-3)
 
 
 def test_fast_particle_is_loud_unless_allowed():

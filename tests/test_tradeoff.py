@@ -173,11 +173,11 @@ def test_stability_cli_writes_csv_and_heatmap(tmp_path):
 
 
 def test_settling_tradeoff_against_the_experiment():
-    """A settling sweep whose runs all reproduce ten Cate's E4 measures the largest speed before the floor
-    against the measured one (not the drag law), and keeps the history's errors per row."""
+    """A settling sweep whose runs all reproduce ten Cate's E4 measures the largest speed against the
+    measured u_max (not the drag law), and keeps the history's errors per row."""
     res = run_tradeoff("settling_sphere", parse_sweeps(["fluid.tau=0.53"]), device="cpu",
                        overrides={"domain.cells_per_diameter": 6, "run.max_steps": 1500})
     r = res["rows"][0]
-    assert res["reference"].startswith("largest settling speed before the floor: measured (ten_cate_2002_E4)")
-    assert r["k_m_s"] == r["settling_max_m_s"] and r["reference_k_m_s"] == pytest.approx(0.1232, abs=1e-4)
+    assert res["reference"].startswith("largest settling speed: measured u_max (ten_cate_2002_E4)")
+    assert r["k_m_s"] == r["settling_max_m_s"] and r["reference_k_m_s"] == 0.12224
     assert abs(r["error_rel"]) < 0.03 and abs(r["history_mean_error"]) < 0.05

@@ -35,8 +35,8 @@ SETTLING_EXPERIMENTS = {
         source="ten Cate et al. (2002) experiment E1 (Re 1.5): u_max of their Table 2; velocity and position "
                "histories digitised by the SedFoam project",
         # The two digitised records disagree with each other and with u_max: the velocities plateau at
-        # 3.76 cm/s (+4.6 % on u_max) and integrate to a fall of 8.6 d by 3.5 s where 8.0 d were there to
-        # fall; the positions give 3.46 cm/s (−3.9 %).  They are compared and reported, and only u_max is
+        # 3.76 cm/s (+4.6 % on u_max) and integrate to a fall of 8.1 d by 3.5 s (8.6 d by the record's
+        # end) where 8.0 d were there to fall; the positions give 3.46 cm/s (−3.9 %).  They are compared and reported, and only u_max is
         # checked (validation.cases_moving).  The window ends at 2.5 s, more than 2 d above the floor in
         # both records, because the records place the slowing near the floor in time only to ~0.3 s.
         file="ten_cate_2002_E1.csv", position_file="ten_cate_2002_E1_position.csv",
@@ -95,20 +95,21 @@ def match_settling_experiment(d, rho_s, rho_f, nu, box_m, release_height_m, rtol
 
 def largest_settling_speed(t_s, gap_m, diameter_m, span_s=SETTLING_MAX_SPAN_S, min_gap_d=SETTLING_MAX_GAP_D):
     """The largest settling speed of a fall sampled at times ``t_s`` with the sphere's gap to the floor
-    ``gap_m``: the displacement over ``span_s`` (a central difference of the gap), taken while the gap
-    exceeds ``min_gap_d`` diameters.  None if the fall never came that close to the floor (the largest
-    speed may then still be ahead)."""
+    ``gap_m``: the displacement over ``span_s`` (the gap's change between the samples nearest
+    t − span/2 and t + span/2, over their time apart), taken over spans whose both ends are more
+    than ``min_gap_d`` diameters above the floor.  None if the fall never came that close to the
+    floor (the largest speed may then still be ahead) or has no such span."""
     t = np.asarray(t_s, dtype=float)
     g = np.asarray(gap_m, dtype=float)
-    if t.size < 3 or g.min() > min_gap_d * diameter_m:
+    if t.size < 3 or not np.all(np.isfinite(g)) or g.min() > min_gap_d * diameter_m:
         return None
-    dt = float(np.median(np.diff(t)))
-    k = max(1, int(round(0.5 * span_s / dt)))
-    if t.size <= 2 * k:
+    lo = np.searchsorted(t, t - 0.5 * span_s)  # the sample at or after t - span/2
+    hi = np.minimum(np.searchsorted(t, t + 0.5 * span_s), t.size - 1)
+    ok = (hi > lo) & (t[hi] - t[lo] >= 0.5 * span_s) & (g[lo] > min_gap_d * diameter_m) & (g[hi] > min_gap_d * diameter_m)
+    if not ok.any():
         return None
-    v = -(g[2 * k:] - g[:-2 * k]) / (t[2 * k:] - t[:-2 * k])
-    keep = g[k:-k] > min_gap_d * diameter_m
-    return float(v[keep].max()) if keep.any() else None
+    v = -(g[hi[ok]] - g[lo[ok]]) / (t[hi[ok]] - t[lo[ok]])
+    return float(v.max())
 
 
 def compare_settling_history(t_s, velocity_m_s, exp, gap_m=None):
@@ -120,7 +121,8 @@ def compare_settling_history(t_s, velocity_m_s, exp, gap_m=None):
     above the floor) against the experiment's u_max; None if the run did not come within a diameter of
     the floor.  Where the experiment has a velocity history: over its window, the mean of model /
     experiment − 1 at the experiment's samples and the largest difference there as a fraction of u_max
-    (None if the run does not cover the window).  Where it has a trajectory too: the largest difference
+    (only ``history_covered`` False if the run stopped before the window's end).  Where it has a
+    trajectory too (three samples or more in the window): the largest difference
     of the gaps at the trajectory's samples in the window (in diameters), and the mean speed of a straight
     line through those samples (the run's gaps at the same times against the experiment's)."""
     t = np.asarray(t_s, dtype=float)
@@ -128,8 +130,10 @@ def compare_settling_history(t_s, velocity_m_s, exp, gap_m=None):
     if t.size < 3:
         return None
     d = exp["diameter_m"]
-    if gap_m is None:  # the gap from the speed, released at the experiment's height
-        gap_m = exp["release_height_m"] - 0.5 * d - np.concatenate([[0.0], np.cumsum(np.diff(t) * 0.5 * (w[1:] + w[:-1]))])
+    if gap_m is None:  # the gap from the speed, released at rest at the experiment's height at t = 0
+        tt, ww = (t, w) if t[0] <= 0.0 else (np.concatenate([[0.0], t]), np.concatenate([[0.0], w]))
+        fall = np.concatenate([[0.0], np.cumsum(np.diff(tt) * 0.5 * (ww[1:] + ww[:-1]))])
+        gap_m = exp["release_height_m"] - 0.5 * d - fall[tt.size - t.size:]
     g = np.asarray(gap_m, dtype=float)
     v_max = largest_settling_speed(t, g, d)
     if v_max is None:
@@ -141,17 +145,19 @@ def compare_settling_history(t_s, velocity_m_s, exp, gap_m=None):
     if "t_s" in exp:
         te, ve = exp["t_s"], exp["velocity_m_s"]
         a, b = exp["window_s"]
-        if t[-1] < b:
-            return None
+        out["window_s"] = [a, b]
+        out["history_covered"] = bool(t[-1] >= b)
+        if not out["history_covered"]:  # stopped before the window's end: the largest speed alone
+            return out
         sel = (te > a) & (te < b)
         wi = np.interp(te[sel], t, w)
-        out.update({"window_s": [a, b], "history_max_velocity_m_s": float(ve[te < b].max()),
+        out.update({"history_max_velocity_m_s": float(ve[te < b].max()),
                     "history_mean_error": float(np.mean(wi / ve[sel] - 1.0)),
                     "history_largest_difference": float(np.max(np.abs(wi - ve[sel])) / v_ref),
                     "samples_compared": int(sel.sum())})
-        if "gap_m" in exp:
-            tp, gp = exp["position_t_s"], exp["gap_m"]
-            sp = (tp > a) & (tp < b)
+        tp, gp = exp.get("position_t_s"), exp.get("gap_m")
+        sp = (tp > a) & (tp < b) if tp is not None else None
+        if sp is not None and sp.sum() >= 3:
             gi = np.interp(tp[sp], t, g)
             s_run, s_exp = -np.polyfit(tp[sp], gi, 1)[0], -np.polyfit(tp[sp], gp[sp], 1)[0]
             out.update({"trajectory_largest_difference_d": float(np.max(np.abs(gi - gp[sp])) / d),

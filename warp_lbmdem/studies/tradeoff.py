@@ -19,9 +19,10 @@ The reference depends on the scene's kind (the CSV's ``reference`` column says w
   coefficient follows from its hydraulic conductivity: with F = G L³, G = ρ g i and
   V_d = k i,  K = F / (6π μ a V_d) = g L³ / (6π ν a k).
 * ``poiseuille``: the analytic mean velocity of the rectangular duct (Fourier series).
-* ``settling_sphere``: when every run reproduces a measured experiment (ten Cate et al.'s E4: the
-  packaged scene), the measured largest speed before the floor, against the run's (the CSV adds the
-  history's mean error and largest difference); otherwise the drag law's terminal velocity
+* ``settling_sphere``: when every run reproduces a measured experiment (ten Cate et al.'s E1-E4; E4
+  is the packaged scene), the experiment's measured largest speed u_max, against the run's (from
+  its displacement, more than a diameter above the floor; the CSV adds the history's mean error and
+  largest difference where the experiment has a history); otherwise the drag law's terminal velocity
   (Schiller–Naumann × the Di Felice wall factor) against the run's plateau speed.
 * anything else (a packed bed): the finest run of the sweep — most cells per diameter,
   then fp64 > fp32 > fp16, TRT over BGK, most solid-fraction sub-samples.
@@ -309,7 +310,7 @@ def run_tradeoff(scene, sweeps, device=None, overrides=None, one_at_a_time=False
             for r in ok:
                 r["k_m_s"] = r["settling_max_m_s"]
             k_ref = ok[0]["settling_experiment_m_s"]
-            desc = f"largest settling speed before the floor: measured ({ok[0]['settling_experiment']})"
+            desc = f"largest settling speed: measured u_max ({ok[0]['settling_experiment']})"
         elif ok:
             k_ref = ok[0]["settling_reference_m_s"]
             desc = "terminal velocity: Schiller-Naumann drag x Di Felice (1996) wall factor"

@@ -31,9 +31,9 @@ SETTLING_E4_QUICK = ["domain.cells_per_diameter=6", "run.max_steps=1500"]
 # needs (s) to come within a diameter of the floor, where their largest speed is read; E1's also covers
 # its history's window (references.SETTLING_EXPERIMENTS)
 SETTLING_OILS = {
-    "E1": (["fluid.density_kg_m3=970", "fluid.dynamic_viscosity_pa_s=0.373", "fluid.tau=1.0"], 3.2),
-    "E2": (["fluid.density_kg_m3=965", "fluid.dynamic_viscosity_pa_s=0.212", "fluid.tau=0.7"], 2.6),
-    "E3": (["fluid.density_kg_m3=962", "fluid.dynamic_viscosity_pa_s=0.113", "fluid.tau=0.58"], 1.8),
+    "E1": (["fluid.density_kg_m3=970", "fluid.dynamic_viscosity_pa_s=0.373", "fluid.tau=1.0"], 3.6),
+    "E2": (["fluid.density_kg_m3=965", "fluid.dynamic_viscosity_pa_s=0.212", "fluid.tau=0.7"], 2.9),
+    "E3": (["fluid.density_kg_m3=962", "fluid.dynamic_viscosity_pa_s=0.113", "fluid.tau=0.58"], 2.0),
 }
 # (the τ of each gives Ma ≈ 0.05 at 9 cells/d, as E4's 0.53 does.)  The case settling_sphere_re runs
 # them at 6 cells/d with --quick, checked against the 10 % a coarse run gives (docs/accuracy.md), and
@@ -155,18 +155,23 @@ def _settling_rows(name, sim, res, device):
     e = ex.get("experiment")
     settings = f"{sim.scene.domain.cells_per_diameter} cells/d, box {sim.shape}, Re {ex['terminal_reynolds']:.3g}"
     if e is None:
-        raise RuntimeError("the settling run did not cover an experiment's window (it stopped after "
-                           f"{res.steps} steps, or the scene reproduces no measured experiment)")
+        raise RuntimeError("the settling run never came within a diameter of the floor (it stopped after "
+                           f"{res.steps} steps), or the scene reproduces no measured experiment")
     src = e["experiment_source"]
     window = f"{e['window_s'][0]:g}-{e['window_s'][1]:g} s"
     rows = [row(name, f"largest settling speed ({e['max_velocity_rule']}) (m/s)", e["max_velocity_m_s"],
-                e["experiment_max_velocity_m_s"], src, SETTLING_MAX_TOL, device=device, settings=settings),
-            row(name, f"velocity history {window}: mean of model / experiment - 1",
-                e["history_mean_error"], 0.0, src, SETTLING_HISTORY_TOL, absolute=True, device=device,
-                settings=settings),
-            row(name, f"velocity history {window}: largest difference / measured u_max",
-                e["history_largest_difference"], 0.0, src, SETTLING_HISTORY_TOL, absolute=True, device=device,
-                settings=settings)]
+                e["experiment_max_velocity_m_s"], src, SETTLING_MAX_TOL, device=device, settings=settings)]
+    if not e.get("history_covered", True):  # it reached the floor before the window's end: a failed row
+        rows.append(row(name, f"velocity history {window}: covered by the run", 0.0, 1.0, src, 0.0,
+                        absolute=True, device=device, settings=settings,
+                        note=f"the run reached the floor before {e['window_s'][1]:g} s"))
+    else:
+        rows += [row(name, f"velocity history {window}: mean of model / experiment - 1",
+                     e["history_mean_error"], 0.0, src, SETTLING_HISTORY_TOL, absolute=True, device=device,
+                     settings=settings),
+                 row(name, f"velocity history {window}: largest difference / measured u_max",
+                     e["history_largest_difference"], 0.0, src, SETTLING_HISTORY_TOL, absolute=True, device=device,
+                     settings=settings)]
     rows.append(row(name, "terminal velocity (m/s)",
                     ex["terminal_velocity_m_s"], ex["reference_velocity_m_s"], ex["reference_source"],
                     SETTLING_DRAG_LAW_TOL, device=device, settings=settings,
