@@ -81,7 +81,7 @@ def test_settling_sphere_against_ten_cate_e4():
 @pytest.mark.slow
 def test_settling_sphere_in_ten_cates_other_oils():
     """The same sphere in E1-E3's oils (Re 1.5, 4.1, 11.6) at 6 cells/d: the largest speed within the
-    10 % the quick validate case allows of each experiment's u_max (measured +5.3 / +7.2 / +3.9 %;
+    10 % the quick validate case allows of each experiment's u_max (measured +5.4 / +7.3 / +3.9 %;
     within 3 % from 12 cells/d, docs/accuracy.md), and E1 compared with both of its digitised records."""
     for ex in SETTLING_OILS:
         sim, res = run_settling(quick=True, experiment=ex)
