@@ -15,7 +15,7 @@ import warnings
 
 import numpy as np
 
-from warp_lbmdem.references import settling_experiment
+from warp_lbmdem.references import release_velocity_bbo, settling_experiment
 from warp_lbmdem.scene import load_scene
 from warp_lbmdem.simulation import Simulation
 from warp_lbmdem.validation.cases_moving import SETTLING_OILS
@@ -65,6 +65,14 @@ def main():
     w = -np.asarray(r.history["settling_velocity_m_s"]) * 100.0
     if a.save:
         np.savez(a.save, t_s=t, velocity_m_s=w / 100.0, height_m=np.asarray(r.history["height_m"]))
+    sc = sim.scene
+    early = np.array([0.05, 0.1, 0.15, 0.2])
+    bbo = release_velocity_bbo(early, 2.0 * sc.particles.radius_m, sc.material.density_kg_m3, sc.fluid.density_kg_m3,
+                               sc.fluid.kinematic_viscosity_m2_s * sc.fluid.density_kg_m3)
+    print("  the start of the fall (cm/s), against the Basset-Boussinesq-Oseen equation (unbounded fluid):")
+    for tt, vb in zip(early, bbo):
+        rec = f", experiment {100 * np.interp(tt, exp['t_s'], exp['velocity_m_s']):6.3f}" if "t_s" in exp else ""
+        print(f"  t = {tt:.2f} s: {np.interp(tt, t, w):6.3f}, BBO {100 * vb:6.3f}{rec}")
     if "t_s" in exp:
         for tt in np.linspace(0.1, exp["window_s"][1], 7):
             print(f"  t = {tt:.2f} s: {np.interp(tt, t, w):6.2f} cm/s, experiment "

@@ -8,7 +8,7 @@ import pytest
 
 from warp_lbmdem import SceneError, StabilityError
 from warp_lbmdem.references import (SETTLING_EXPERIMENTS, compare_settling_history, largest_settling_speed,
-                                   match_settling_experiment, settling_experiment)
+                                   match_settling_experiment, release_velocity_bbo, settling_experiment)
 from warp_lbmdem.validation.cases_moving import (FLUIDIZATION_ONSET_TOL, SETTLING_DRAG_LAW_TOL, SETTLING_HISTORY_TOL,
                                                  SETTLING_MAX_TOL, SETTLING_QUICK, fluidization_overrides, quick_bed,
                                                  SETTLING_OILS, SETTLING_RE_QUICK_TOL, run_settling)
@@ -143,6 +143,23 @@ def test_largest_settling_speed_reads_the_displacement_not_the_ripple():
     e2 = settling_experiment("ten_cate_2002_E2")
     c = compare_settling_history(t, 0.05718 / v0 * w, e2, gap_m=0.12 - 0.05718 / v0 * (0.12 - gap))
     assert c["max_velocity_error"] == pytest.approx(0.0, abs=3e-3) and "history_mean_error" not in c
+
+
+def test_release_velocity_bbo_limits():
+    """The Basset-Boussinesq-Oseen reference for the start of a fall: without the history force it is
+    the exponential approach v_t (1 - exp(-t/τ)), τ = (m + m_f/2) / (3π μ d); with it, in the Stokes
+    regime, the speed approaches v_t as 1 - v/v_t = a / √(π ν t) (Basset's algebraic tail), which the
+    exponential alone would not show (its deficit at t = 500 τ is e^-500)."""
+    d, rs, rf, mu, g = 0.01, 1120.0, 1000.0, 10.0, 9.81
+    vt = (rs - rf) * g * d * d / (18.0 * mu)
+    vol = math.pi * d**3 / 6.0
+    tau = (rs * vol + 0.5 * rf * vol) / (3.0 * math.pi * mu * d)
+    t = np.array([tau, 3.0 * tau])
+    v = release_velocity_bbo(t, d, rs, rf, mu, g, basset=False, dt_s=tau / 200.0)
+    np.testing.assert_allclose(v / vt, 1.0 - np.exp(-t / tau), rtol=5e-3)
+    t = np.array([0.25, 0.5])
+    deficit = 1.0 - release_velocity_bbo(t, d, rs, rf, mu, g, dt_s=1e-4) / vt
+    np.testing.assert_allclose(deficit, 0.5 * d / np.sqrt(math.pi * mu / rf * t), rtol=0.05)
 
 
 def test_ten_cate_e1_records_and_trajectory_comparison():

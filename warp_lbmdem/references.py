@@ -15,7 +15,7 @@ from .units import G
 __all__ = ["mass_median_diameter", "carman_kozeny_k", "array_cell_edge", "array_drag_coefficient",
            "settling_reference", "terminal_velocity", "cubic_array_constant", "dilute_array_drag",
            "SETTLING_EXPERIMENTS", "settling_experiment", "match_settling_experiment", "largest_settling_speed",
-           "compare_settling_history"]
+           "compare_settling_history", "release_velocity_bbo"]
 
 _DATA = Path(__file__).resolve().parent / "data"
 
@@ -164,6 +164,34 @@ def compare_settling_history(t_s, velocity_m_s, exp, gap_m=None):
                         "trajectory_speed_m_s": float(s_run), "experiment_trajectory_speed_m_s": float(s_exp),
                         "trajectory_speed_error": float(s_run / s_exp - 1.0), "trajectory_samples": int(sp.sum())})
     return out
+
+
+def release_velocity_bbo(t_s, diameter_m, solid_density_kg_m3, fluid_density_kg_m3, dynamic_viscosity_pa_s,
+                         g=G, basset=True, dt_s=2e-4):
+    """The speed (m/s) at times ``t_s`` of a sphere released from rest in an unbounded fluid, from the
+    Basset–Boussinesq–Oseen equation: (m + m_f/2) dv/dt = (m − m_f) g − 3π μ d v (1 + 0.15 Re^0.687)
+    − (3/2) d² √(π ρ_f μ) ∫₀ᵗ (dv/dτ) / √(t − τ) dτ (Schiller–Naumann's steady drag, Basset's history
+    force), stepped at ``dt_s`` with the history integral's kernel integrated exactly over each step.
+    A reference for the start of a fall, before the walls matter: at a finite Re the history force
+    decays faster than Basset's kernel, so the equation's speed is the lower of the two there."""
+    d, mu, rf = diameter_m, dynamic_viscosity_pa_s, fluid_density_kg_m3
+    vol = math.pi * d**3 / 6.0
+    m, mf = solid_density_kg_m3 * vol, rf * vol
+    t_end = float(np.max(t_s))
+    n = max(1, int(math.ceil(t_end / dt_s)))
+    dt = t_end / n
+    t = np.arange(n + 1) * dt
+    v = np.zeros(n + 1)
+    a = np.zeros(n)
+    c_b = 1.5 * d * d * math.sqrt(math.pi * rf * mu) if basset else 0.0
+    for k in range(n):
+        re = rf * v[k] * d / mu
+        drag = 3.0 * math.pi * mu * d * v[k] * (1.0 + 0.15 * re**0.687)
+        tk = t[k + 1]
+        hist = c_b * float(np.dot(a[:k], 2.0 * (np.sqrt(tk - t[:k]) - np.sqrt(tk - t[1:k + 1])))) if k else 0.0
+        a[k] = ((m - mf) * g - drag - hist) / (m + 0.5 * mf + c_b * 2.0 * math.sqrt(dt))  # this step's part implicit
+        v[k + 1] = v[k] + a[k] * dt
+    return np.interp(t_s, t, v)
 
 
 def mass_median_diameter(d):
