@@ -18,11 +18,11 @@ import numpy as np
 from warp_lbmdem.references import release_velocity_bbo, settling_experiment
 from warp_lbmdem.scene import load_scene
 from warp_lbmdem.simulation import Simulation
-from warp_lbmdem.validation.cases_moving import SETTLING_OILS
+from warp_lbmdem.validation.cases_moving import SETTLING_E4_FALL_S, SETTLING_OILS, settling_steps
 
 # each experiment's oil (the scene's sphere, box and release are E4's, which all four share) and the
 # fall time to run (s)
-OIL = {"E4": ([], 1.2), **{k: ([o for o in v[0] if not o.startswith("fluid.tau=")], v[1]) for k, v in SETTLING_OILS.items()}}
+OIL = {"E4": ([], SETTLING_E4_FALL_S), **{k: ([o for o in v[0] if not o.startswith("fluid.tau=")], v[1]) for k, v in SETTLING_OILS.items()}}
 
 
 def main():
@@ -38,11 +38,9 @@ def main():
     ov = [f"domain.cells_per_diameter={a.cells_per_diameter}", f"fluid.tau={a.tau}", "run.output_frames=0"]
     ov += OIL[a.experiment][0] + list(a.overrides)
     warnings.simplefilter("ignore")
-    dt = Simulation(load_scene("settling_sphere", overrides=ov + ["run.max_steps=1"]), device=a.device).units.dt
-    t_end = OIL[a.experiment][1]
+    steps, dt = settling_steps(ov, OIL[a.experiment][1])
     t0 = time.perf_counter()
-    sim = Simulation(load_scene("settling_sphere", overrides=ov + [f"run.max_steps={int(t_end / dt)}"]),
-                     device=a.device)
+    sim = Simulation(load_scene("settling_sphere", overrides=ov + [f"run.max_steps={steps}"]), device=a.device)
     r = sim.run()
     e = r.extra.get("experiment")
     print(f"{a.experiment}, {a.cells_per_diameter} cells/d, tau {a.tau}, {' '.join(a.overrides) or 'scene defaults'}: "

@@ -186,7 +186,7 @@ def release_velocity_bbo(t_s, diameter_m, solid_density_kg_m3, fluid_density_kg_
     c_b = 1.5 * d * d * math.sqrt(math.pi * rf * mu) if basset else 0.0
     for k in range(n):
         re = rf * v[k] * d / mu
-        drag = 3.0 * math.pi * mu * d * v[k] * (1.0 + 0.15 * re**0.687)
+        drag = 3.0 * math.pi * mu * d * v[k] * _schiller_naumann(re)
         tk = t[k + 1]
         hist = c_b * float(np.dot(a[:k], 2.0 * (np.sqrt(tk - t[:k]) - np.sqrt(tk - t[1:k + 1])))) if k else 0.0
         a[k] = ((m - mf) * g - drag - hist) / (m + 0.5 * mf + c_b * 2.0 * math.sqrt(dt))  # this step's part implicit
@@ -266,6 +266,11 @@ def dilute_array_drag(solid_fraction, arrangement):
     return 1.0 / (1.0 - cubic_array_constant(arrangement) * phi ** (1.0 / 3.0) + phi)
 
 
+def _schiller_naumann(re):
+    """Schiller–Naumann's factor on Stokes drag, 1 + 0.15 Re^0.687 (C_D = 24/Re times it)."""
+    return 1.0 + 0.15 * re**0.687
+
+
 def settling_reference(d, rho_s, rho_f, nu, g=G, box_width_m=None):
     """Terminal velocity of a sphere: Schiller–Naumann drag, C_D = 24/Re (1 + 0.15 Re^0.687)
     (within about 5 % of the standard drag curve for Re < 800), times the Di Felice (1996)
@@ -275,7 +280,7 @@ def settling_reference(d, rho_s, rho_f, nu, g=G, box_width_m=None):
     w = (rho_s - rho_f) * g * d * d / (18.0 * rho_f * nu)  # Stokes start
     for _ in range(200):
         re = max(w * d / nu, 1e-12)
-        cd = 24.0 / re * (1.0 + 0.15 * re**0.687)
+        cd = 24.0 / re * _schiller_naumann(re)
         w_new = math.sqrt(4.0 * (rho_s - rho_f) * g * d / (3.0 * rho_f * cd))
         if abs(w_new - w) < 1e-12 * w_new:
             break

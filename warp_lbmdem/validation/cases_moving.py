@@ -11,7 +11,7 @@ from ..simulation import Simulation
 from ..units import LatticeUnits
 from . import case, row
 
-__all__ = ["SETTLING_QUICK", "SETTLING_E4_QUICK", "SETTLING_OILS", "run_settling", "fluidization_overrides", "run_fluidization", "quick_bed"]
+__all__ = ["SETTLING_QUICK", "SETTLING_E4_QUICK", "SETTLING_OILS", "settling_steps", "run_settling", "fluidization_overrides", "run_fluidization", "quick_bed"]
 
 # A mechanism box for tests (voxelisation, graphs, resume, stability guards), not a validation: ten
 # Cate et al.'s (2002) E3 sphere and oil (d = 15 mm, ρ_s = 1120, ρ_f = 962, ν = 1.175e-4 m²/s,
@@ -40,6 +40,17 @@ SETTLING_OILS = {
 # at 12 cells/d in full, against the issue's 3 %
 SETTLING_RE_QUICK_TOL = 0.10
 SETTLING_RE_FULL_CPD = 12
+# the time (s) E4's fall takes to pass its history's window (scripts/ten_cate.py runs that long)
+SETTLING_E4_FALL_S = 1.2
+
+
+def settling_steps(overrides, t_s):
+    """The fluid steps of the settling scene with ``overrides`` that cover ``t_s`` seconds (its time step
+    from the lattice units, without building the run), and that time step."""
+    sc = load_scene("settling_sphere", overrides=list(overrides))
+    u = LatticeUnits.from_grain(2.0 * sc.particles.radius_m, sc.domain.cells_per_diameter,
+                                nu=sc.fluid.kinematic_viscosity_m2_s, tau=sc.fluid.tau)
+    return math.ceil(t_s / u.dt), u.dt
 # tolerances: the issue's targets against the experiment (largest speed 3 %, history 5 %); the drag
 # law is a secondary check (it is not a measurement in this box: the correlation reads 13-20 % below
 # ten Cate's measured speeds)
@@ -74,10 +85,7 @@ def run_settling(quick=True, device=None, precision=None, extra=(), experiment="
     if precision:
         ov.append(f"fluid.precision={precision}")
     if experiment in SETTLING_OILS:  # the steps that cover the fall, from the lattice's time step
-        sc = load_scene("settling_sphere", overrides=ov)
-        u = LatticeUnits.from_grain(2.0 * sc.particles.radius_m, sc.domain.cells_per_diameter,
-                                    nu=sc.fluid.kinematic_viscosity_m2_s, tau=sc.fluid.tau)
-        ov.append(f"run.max_steps={math.ceil(t_fall / u.dt)}")
+        ov.append(f"run.max_steps={settling_steps(ov, t_fall)[0]}")
     sim = Simulation(load_scene("settling_sphere", overrides=ov), device=device)
     return sim, sim.run()
 
