@@ -135,7 +135,9 @@ class StepConfig:
     solid: bool = False  # read the solid flag field
     force: bool = False  # Guo body force
     psm: bool = False  # partially saturated cells
-    psm_weighting: str = "nt"  # nt: B(eps, tau) of Noble & Torczynski; epsilon: B = eps
+    # nt: B(eps, tau) of Noble & Torczynski; epsilon: B = eps; none: B = 0 (moving grains with a staircase
+    # surface, particles.surface = "bounce_back": the listed cells are fluid or moving bounce-back nodes)
+    psm_weighting: str = "nt"
     psm_omega: str = "particle"  # particle: f_-i^eq(rho, U_p); source: f_-i^eq(rho, u_f)
     macro: bool = False  # write rho and u of every cell
     moving_solid: bool = False  # flags 2/4/5 mark cells covered by moving grains (moving bounce-back nodes)
@@ -242,6 +244,7 @@ def make_step_kernel(cfg: StepConfig):
     FORCE = cfg.force
     PSM = cfg.psm and not PLAIN
     NT = cfg.psm_weighting == "nt"
+    NO_B = cfg.psm_weighting == "none"
     OMEGA_P = cfg.psm_omega == "particle"
     MACRO = cfg.macro
     FP16 = cfg.precision == "fp16"
@@ -930,8 +933,10 @@ def make_step_kernel(cfg: StepConfig):
     @wp.func(inline=True)
     def psm_weight(eps_total: C, tau: C) -> C:
         """The solid weight B of a cell of solid fraction ε: Noble & Torczynski's
-        B = ε(τ − ½)/((1 − ε) + (τ − ½)), or B = ε (psm_weighting = "epsilon")."""
+        B = ε(τ − ½)/((1 − ε) + (τ − ½)), or B = ε (psm_weighting = "epsilon"), or 0 ("none")."""
         b = eps_total
+        if wp.static(NO_B):
+            b = C(0.0)
         if wp.static(NT):
             tm = tau - C(0.5)
             b = eps_total * tm / ((C(1.0) - eps_total) + tm)

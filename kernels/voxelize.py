@@ -123,12 +123,15 @@ def mark_cells(
     py: int,
     pz: int,
     span: int,
+    margin: float,
     cell_count: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
+    """Count every cell that reaches within ``margin`` cells of a sphere (0: the cells it touches; a
+    margin gives the fluid cells beside its surface an entry too, for their links' momentum)."""
     p, t = wp.tid()
     c = pos[p]
-    r = radius[p]
+    r = radius[p] + margin
     if t == 0:
         ext = int(wp.floor(c[0] + r)) - int(wp.floor(c[0] - r))
         ext = wp.max(ext, int(wp.floor(c[1] + r)) - int(wp.floor(c[1] - r)))
@@ -374,6 +377,9 @@ def update_covered_flags(
     psm_particle: wp.array2d(dtype=wp.int32),
     psm_eps: wp.array2d(dtype=float),
     full: float,
+    centre_rule: int,
+    pos: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
     nx: int,
     ny: int,
     nz: int,
@@ -383,11 +389,14 @@ def update_covered_flags(
     flags: wp.array(dtype=wp.uint8),
 ):
     """After a voxelisation of moving grains: a cell with Σε ≥ ``full`` (the frozen path's rule
-    for bounce-back nodes) is covered, provided that each of its 18 neighbours has an entry (the
-    fluid beside it needs one for the link momentum; sub-sampling can fill a cell whose corner
-    neighbour misses the sphere).  Flags of collide_stream: 2 placeholder, 4 newly covered,
-    5 newly uncovered; 1 (fixed solid) is never touched.  The grain with the largest ε goes
-    to slot 0 (the fluid kernel takes the wall velocity from it)."""
+    for bounce-back nodes) is covered, or with ``centre_rule`` a cell whose centre lies inside a
+    grain (the staircase surface of Ladd's moving bounce-back), provided that each of its 18
+    neighbours has an entry (the fluid beside it needs one for the link momentum; sub-sampling
+    can fill a cell whose corner neighbour misses the sphere; the centre rule's voxelisation
+    lists every cell within 0.75 of a surface).  Flags of collide_stream: 2 placeholder, 4 newly
+    covered, 5 newly uncovered; 1 (fixed solid) is never touched.  The grain with the largest ε
+    (the centre rule: the one that holds the centre deepest) goes to slot 0 (the fluid kernel
+    takes the wall velocity from it)."""
     e = wp.tid()
     if e >= n_entries[0]:
         return
@@ -395,20 +404,33 @@ def update_covered_flags(
     f = flags[cell]
     if f == wp.uint8(1):
         return
+    x = cell % nx
+    y = (cell / nx) % ny
+    z = cell / (nx * ny)
     eps = float(0.0)
-    big = float(-1.0)
+    big = float(-1.0e30)
     first = int(0)
+    inside = int(0)
     for k in range(psm_particle.shape[1]):
-        if psm_particle[e, k] >= 0:
+        p = psm_particle[e, k]
+        if p >= 0:
             eps += psm_eps[e, k]
-            if psm_eps[e, k] > big:
-                big = psm_eps[e, k]
+            score = float(psm_eps[e, k])
+            if centre_rule != 0:
+                c = pos[p]
+                dxc = wrap_min_image(float(x) + 0.5 - c[0], nx, px)
+                dyc = wrap_min_image(float(y) + 0.5 - c[1], ny, py)
+                dzc = wrap_min_image(float(z) + 0.5 - c[2], nz, pz)
+                score = radius[p] - wp.sqrt(dxc * dxc + dyc * dyc + dzc * dzc)  # > 0: the centre is inside
+                if score > 0.0:
+                    inside = 1
+            if score > big:
+                big = score
                 first = k
     covered = eps >= full
+    if centre_rule != 0:
+        covered = inside != 0
     if covered:
-        x = cell % nx
-        y = (cell / nx) % ny
-        z = cell / (nx * ny)
         for dz in range(-1, 2):
             for dy in range(-1, 2):
                 for dx in range(-1, 2):

@@ -448,3 +448,48 @@ def test_fluid_cell_list_launch_matches_the_lattice_launch():
         np.testing.assert_array_equal(f3[:, fluid], f0[:, fluid])
         if exchange:
             np.testing.assert_array_equal(x3, x0)
+
+
+# --- moving grains with Ladd's staircase surface (particles.surface = "bounce_back") ---------------
+def test_staircase_covers_the_cells_whose_centre_is_inside():
+    # the centre rule: a cell is a moving bounce-back node exactly when its centre lies inside the sphere
+    # (here one that crosses a periodic face), and every neighbour of such a node has an entry (its links'
+    # momentum needs one)
+    n, a = 14, 3.3
+    c = np.array([0.6, 6.37, 7.81])  # within a radius of the x = 0 face: the sphere wraps
+    model, psm = cc.sphere_psm((n, n, n), [c], [a], surface="bounce_back", device=DEVICE)
+    flags = model.flags.numpy().reshape(n, n, n)  # (z, y, x)
+    z, y, x = np.meshgrid(*(np.arange(n) + 0.5,) * 3, indexing="ij")
+    d = np.stack([x - c[0], y - c[1], z - c[2]])
+    d = d - n * np.round(d / n)  # minimum image
+    inside = np.sum(d * d, axis=0) < a * a
+    assert inside.sum() > 100
+    np.testing.assert_array_equal(np.isin(flags, (2, 4)), inside)
+    listed = psm.arrays.psm_index.numpy().reshape(n, n, n) >= 0
+    for dz in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if 0 < dx * dx + dy * dy + dz * dz < 3:
+                    assert listed[np.roll(inside, (dz, dy, dx), axis=(0, 1, 2))].all()
+
+
+def test_staircase_conserves_momentum_and_mass():
+    # a free sphere in a closed periodic box with Ladd's staircase surface: the link momenta at the
+    # midpoints, the fluid a covered cell swallows and the placeholder an uncovered cell releases all go
+    # to the grain.  Measured (fp64, 300 steps, C_v = 1): drift 3.5e-9, mass 5e-15.
+    r = cc.momentum_exchange_conservation(box=16, radius=3.0, steps=300, precision="fp64", psm_omega="particle",
+                                          moving_solids=True, virtual_mass=1.0, surface="bounce_back", device=DEVICE)
+    assert r["particle_momentum_change"] > 0.05
+    assert r["max_rel_drift"] < 1e-6
+    assert r["mass_drift"] < 1e-12
+    assert r["max_speed_ratio"] < 2.0
+
+
+@pytest.mark.slow
+def test_staircase_dragged_sphere_stokes_hasimoto():
+    # a sphere (a = 4) dragged through a periodic box with the staircase surface: drag within 3 % of
+    # Stokes × Hasimoto.  Measured +1.2 % (PSM: −3.1 %), 76 s on a 2-core CPU.
+    r = cc.dragged_sphere(box=32, radius=4.0, u=(0.004, 0.0, 0.0), steps=2000, average=200, surface="bounce_back",
+                          device=DEVICE)
+    assert r["drag_along"] < 0
+    assert abs(r["ratio"] - 1.0) < 0.03

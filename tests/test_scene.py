@@ -323,3 +323,18 @@ def test_settling_defaults_and_keys_of_other_kinds(tmp_path):
     for key in ("particles.release_position_m=[0.001, 0.001, 0.001]", "run.stop_height_m=0.01"):
         with pytest.raises(SceneError, match=key.split("=")[0] + ".*only by scene.kind = 'settling_sphere'"):
             load_scene("default", [key])
+
+
+def test_staircase_surface_is_for_moving_grains_with_bounce_back_interiors(capsys):
+    # particles.surface = "bounce_back" (Ladd's staircase of moving grains) is refused where grains do not
+    # move (they take fluid.solid_boundary) and with the equilibrium interior; the CLI exits 2 naming the key
+    from warp_lbmdem.cli import main
+
+    s = load_scene("settling_sphere", ["particles.surface=bounce_back"])
+    assert s.particles.surface == "bounce_back" and load_scene("settling_sphere").particles.surface == "psm"
+    with pytest.raises(SceneError, match="particles.surface.*particles.frozen = false.*fluid.solid_boundary"):
+        load_scene("default", ["particles.surface=bounce_back"])
+    with pytest.raises(SceneError, match="particles.surface.*particles.interior = 'bounce_back'"):
+        load_scene("settling_sphere", ["particles.surface=bounce_back", "particles.interior=equilibrium"])
+    rc = main(["run", "sphere_array_sc", "--set", "particles.surface=bounce_back", "--plan", "--quiet"])
+    assert rc == 2 and "particles.surface" in capsys.readouterr().err

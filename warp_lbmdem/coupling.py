@@ -18,6 +18,9 @@ from .kernels.collide_stream import PSM_SLOTS
 from .lbm import FluidModel, PsmCoupling
 
 FULLY_COVERED = 1.0 - 1e-6  # ε above which a cell of a fixed grain becomes a bounce-back node
+# the surface model of moving grains (scene key particles.surface; PsmLattice's surface)
+MOVING_SURFACES = ("psm", "bounce_back")
+CENTRE_RULE_MARGIN = 0.75  # cells listed beyond a surface with the centre rule (> √2/2, see PsmLattice)
 
 __all__ = ["PsmLattice", "FixedSolidFraction"]
 
@@ -34,10 +37,15 @@ class PsmLattice:
     dx, dt : lattice spacing (m) and time step (s), for the SI ↔ lattice conversion.
     origin : SI position of the lattice corner (cell (0,0,0) covers [origin, origin + dx]).
     subsamples : points per axis for ε in cells the sphere surface cuts (n³ in all).
+    surface : with moving solids (``model.moving_solids``), which cells become moving bounce-back
+        nodes: "psm", those wholly inside a grain (Σε ≥ FULLY_COVERED; the cells its surface cuts are
+        partially saturated), or "bounce_back", those whose centre lies inside a grain (Ladd's staircase
+        surface; the model's ``psm_weighting`` is then "none", and every cell within 0.75 of a surface
+        gets an entry for its links' momentum).
     """
 
     def __init__(self, model: FluidModel, n_particles, dx, dt, origin=(0.0, 0.0, 0.0), subsamples=4,
-                 max_radius_m=None, capacity=None):
+                 max_radius_m=None, capacity=None, surface="psm"):
         if not model.psm:
             raise ValueError("PsmLattice needs a FluidModel built with psm=True")
         if not (1 <= int(subsamples) <= 16):
@@ -49,13 +57,21 @@ class PsmLattice:
         self.dt = float(dt)
         self.origin = wp.vec3(*[float(o) for o in origin])
         self.subsamples = int(subsamples)
+        if surface not in MOVING_SURFACES:
+            raise SceneError(f"particles.surface must be one of {MOVING_SURFACES}, got {surface!r}")
+        if surface == "bounce_back" and not (model.moving_solids and model.psm_weighting == "none"):
+            raise ValueError("surface='bounce_back' needs a FluidModel with moving_solids=True and psm_weighting='none'")
+        self.surface = surface
+        # cells listed beyond a grain's surface: the centre rule covers a cell whose centre is barely
+        # inside, and its neighbours (link midpoints 0.5 to 0.71 from that centre) need entries
+        self.margin = CENTRE_RULE_MARGIN if surface == "bounce_back" else 0.0
         nx, ny, nz = model.shape
         r = (max_radius_m / dx) if max_radius_m else 0.5 * min(nx, ny, nz)
-        # voxelisation threads per grain: every cell a grain of radius ≤ r can touch
-        self.span = vk.box_span(r)
+        # voxelisation threads per grain: every cell a grain of radius ≤ r (and the margin) can touch
+        self.span = vk.box_span(r + self.margin)
         self._max_radius_lu = float(r)
         if capacity is None:
-            capacity = int(self.n * (2.0 * r + 2.0) ** 3 * 0.75) + 64
+            capacity = int(self.n * (2.0 * (r + self.margin) + 2.0) ** 3 * 0.75) + 64
             capacity = min(capacity, model.cell_count)
         self.capacity = int(capacity)
         d = self.device
@@ -100,7 +116,8 @@ class PsmLattice:
             self.overflow.zero_()  # else the flags accumulate until check_overflow()
         nx, ny, nz, px, py, pz = self._dims
         box = (self.n, self.span**3)
-        wp.launch(vk.mark_cells, dim=box, inputs=[a.particle_pos, self.radius_lu, nx, ny, nz, px, py, pz, self.span],
+        wp.launch(vk.mark_cells, dim=box, inputs=[a.particle_pos, self.radius_lu, nx, ny, nz, px, py, pz, self.span,
+                                                  self.margin],
                   outputs=[self.cell_count, self.overflow], device=d)
         wp.launch(vk.assign_entries, dim=self.model.cell_count,
                   inputs=[self.cell_count, self.capacity], outputs=[self.n_entries, a.psm_index, a.psm_cell,
@@ -111,6 +128,7 @@ class PsmLattice:
         if self.model.moving_solids:
             wp.launch(vk.update_covered_flags, dim=self.capacity,
                       inputs=[self.n_entries, a.psm_cell, a.psm_index, a.psm_particle, a.psm_eps, float(FULLY_COVERED),
+                              int(self.surface == "bounce_back"), a.particle_pos, self.radius_lu,
                               nx, ny, nz, px, py, pz], outputs=[self.model.flags], device=d)
             wp.launch(vk.release_stale_flags, dim=self.model.cell_count, inputs=[a.psm_index],
                       outputs=[self.model.flags], device=d)

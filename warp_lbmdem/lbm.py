@@ -167,8 +167,11 @@ class FluidModel:
             raise SceneError(f"collision must be one of {COLLISIONS}, got {self.collision!r}")
         if self.precision not in PRECISIONS:
             raise SceneError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
-        if self.psm_weighting not in ("nt", "epsilon"):
-            raise SceneError(f"psm_weighting must be 'nt' or 'epsilon', got {self.psm_weighting!r}")
+        if self.psm_weighting not in ("nt", "epsilon", "none"):
+            raise SceneError(f"psm_weighting must be 'nt', 'epsilon' or 'none', got {self.psm_weighting!r}")
+        if self.psm_weighting == "none" and not self.moving_solids:
+            raise SceneError("psm_weighting='none' (no partially saturated cells) is the staircase surface of moving "
+                             "grains: it needs moving_solids=True")
         if self.psm_omega not in ("source", "particle"):
             raise SceneError(f"psm_omega must be 'source' or 'particle', got {self.psm_omega!r}")
         if self.storage not in STORAGES:

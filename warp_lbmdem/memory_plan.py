@@ -255,9 +255,13 @@ def _config(scene, cuda):
     if kind == "settling_sphere" or kind == "poiseuille":
         storage = "lattice"
     moving = grains and not frozen
+    from .coupling import CENTRE_RULE_MARGIN
+
     return {
         "grains": grains, "frozen": frozen, "sharp": sharp, "moving": moving,
         "moving_solids": moving and scene.particles.interior == "bounce_back",
+        # Ladd's staircase surface of moving grains lists a shell of cells beyond each surface
+        "margin": CENTRE_RULE_MARGIN if moving and scene.particles.surface == "bounce_back" else 0.0,
         "psm_fixed": grains and (sharp or frozen),  # the PsmLattice's model has fixed_grains (cell ε)
         "storage": storage if grains else "lattice",
         "interpolation": f.interpolation if sharp and f.solid_boundary == "interpolated" else "none",
@@ -405,7 +409,7 @@ def _level_bytes(scene, geo, cpd, cuda, shape, dx, cells, buf_z) -> LevelPlan:
         host += 5.0 * cells + 20.0 * links  # SolidLinks: solid, link_mask; link_cell, link_dir, q_wall
     if n:
         r_lu = r_max / dx
-        span = 2.0 * r_lu + 2.0
+        span = 2.0 * (r_lu + c.get("margin", 0.0)) + 2.0
         capacity = int(min(n * span * span * span * 0.75 + 64, cells))
         # per listed cell: the slots' grain and ε, their exchange, the cell and the entry fill; the split step's
         # two lists of the entries (placeholders, the others), 4 B each

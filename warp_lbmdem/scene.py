@@ -218,7 +218,7 @@ _FIELDS = [
     _enum("fluid.psm_weighting", ("nt", "epsilon"), "PSM weighting B: Noble–Torczynski formula B = ε(τ−½)/((1−ε)+(τ−½)), or B = ε."),
     _enum("fluid.psm_omega", ("particle", "source"), "PSM solid collision Ω^s uses f_−i^eq(U_f) (\"source\", Noble–Torczynski) or f_−i^eq(U_p) (\"particle\")."),
     _num("fluid.solid_subsamples", "int", 4, "Sub-samples per cell edge when computing the solid fraction ε of a cell.", ge=1, le=16),
-    _enum("fluid.solid_boundary", ("interpolated", "psm", "bounce_back"), "How grains that do not move meet the fluid: \"interpolated\" (nodes inside a grain solid; on every link cut by a sphere, an interpolated bounce-back, fluid.interpolation, with the wall distance from the sphere), \"psm\" (partially saturated cells, Noble & Torczynski; the model moving grains always use) or \"bounce_back\" (the same solid nodes, half-way bounce-back: a staircase). docs/accuracy.md compares them."),
+    _enum("fluid.solid_boundary", ("interpolated", "psm", "bounce_back"), "How grains that do not move meet the fluid: \"interpolated\" (nodes inside a grain solid; on every link cut by a sphere, an interpolated bounce-back, fluid.interpolation, with the wall distance from the sphere), \"psm\" (partially saturated cells, Noble & Torczynski; moving grains choose theirs with particles.surface) or \"bounce_back\" (the same solid nodes, half-way bounce-back: a staircase). docs/accuracy.md compares them."),
     _enum("fluid.interpolation", ("cli", "linear", "quadratic", "parabolic"), "Interpolated bounce-back rule of fluid.solid_boundary = \"interpolated\": \"cli\", the central linear interpolation of Ginzburg & d'Humières (2003), whose steady flow with TRT does not depend on τ; \"parabolic\", a five-population rule with a force term that puts the wall exactly at the sphere for every parabolic flow, Λ and τ (also τ-independent; measured stable for τ ≥ 0.7 at Λ = 3/16 or 1/12 and for every τ at Λ = 1/4: docs/accuracy.md); or Bouzidi, Firdaouss & Lallemand's (2001) \"linear\" or \"quadratic\" rules (their k moves with τ)."),
     _enum("fluid.storage", ("auto", "lattice", "fluid"), "Where the populations live around grains that do not move: every lattice cell, or only the fluid cells (\"fluid\": the cells wholly inside grains take no memory; same results bit for bit). \"auto\" picks the faster for the device (docs/performance.md)."),
     # [domain]
@@ -246,6 +246,7 @@ _FIELDS = [
     _num("particles.porosity", "float", 0.40, "Target porosity n of the packing.", ge=0.2, le=0.7, interval=True),
     _bool("particles.frozen", True, "Grains held fixed during the flow (permeability below the critical gradient: DEM and re-voxelisation skipped)."),
     _enum("particles.interior", ("bounce_back", "equilibrium"), "Cells wholly inside a moving grain: moving bounce-back nodes (Ladd's link momentum with the grain's velocity; a frozen bed's grains are fixed bounce-back nodes either way), or partially saturated cells reset to equilibrium at the grain's velocity every step (the earlier model: fluid mass diffuses through the grains)."),
+    _enum("particles.surface", ("psm", "bounce_back"), "The surface of moving grains (particles.frozen = false; frozen grains take fluid.solid_boundary): \"psm\", partially saturated cells where the surface cuts a cell (Noble & Torczynski, fluid.psm_weighting and fluid.psm_omega) around moving bounce-back interiors, the force summed from both; or \"bounce_back\", Ladd's staircase: a cell whose centre lies inside a grain is a moving bounce-back node, every other cell fluid, and the force is the momentum exchanged at the link midpoints (with the fluid a moving grain covers or uncovers). Needs particles.interior = \"bounce_back\". docs/accuracy.md compares them."),
     _num("particles.virtual_mass", "float", 1.0, "Virtual-mass coefficient C_v of moving grains (Schwarz, Kempe & Fröhlich 2015): (m + C_v ρ_f V) ΔU = F Δt + C_v ρ_f V ΔU_prev each fluid step. It stabilises the explicit coupling, which oscillates and blows up for light or coarsely resolved grains (ρ_s/ρ_f below about 1 + 10/a, a the radius in cells: sand at 6 cells/d is there), and leaves steady states unchanged; 0 = the plain explicit update.", ge=0, le=4),
     _bool("particles.rotation", True, "Integrate grain rotation."),
     _num("particles.seed", "int", 0, "Random seed of the packing generator.", ge=0),
@@ -394,6 +395,7 @@ class ParticleParams:
     porosity: float
     frozen: bool
     interior: str
+    surface: str
     virtual_mass: float
     rotation: bool
     seed: int
@@ -855,6 +857,18 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None, explicit=frozenset())
     if v["particles.arrangement"] != "sc" and kind != "sphere_array":
         raise SceneError(f"particles.arrangement is used only by scene.kind = 'sphere_array', got scene.kind = "
                          f"'{kind}': leave it unset")
+
+    if v["particles.surface"] != "psm":
+        moving = kind in ("permeability", "fluidization", "settling_sphere") and not v["particles.frozen"]
+        if not moving:
+            raise SceneError(f"particles.surface = {v['particles.surface']!r} is the surface of moving grains: it needs "
+                             f"scene.kind 'permeability', 'fluidization' or 'settling_sphere' with particles.frozen = "
+                             f"false (got scene.kind = '{kind}', particles.frozen = {v['particles.frozen']}); grains "
+                             f"that do not move take fluid.solid_boundary")
+        if v["particles.interior"] != "bounce_back":
+            raise SceneError(f"particles.surface = {v['particles.surface']!r} makes every cell whose centre lies inside "
+                             f"a grain a moving bounce-back node: it needs particles.interior = 'bounce_back', got "
+                             f"{v['particles.interior']!r}")
 
     for key in ("particles.release_position_m", "run.stop_height_m"):
         if v[key] is not None and kind != "settling_sphere":

@@ -321,6 +321,8 @@ class Simulation:
         """The builders' FluidModel: the whole lattice on one rank; on several ranks (``comm``) this rank's
         block of z-layers with its halos (:class:`warp_lbmdem.distributed.Slab`), after refusing what does
         not run on several ranks."""
+        if kw.get("moving_solids") and self.scene.particles.surface == "bounce_back":
+            kw["psm_weighting"] = "none"  # Ladd's staircase: the listed cells are fluid or moving nodes
         if self.comm is None:
             return FluidModel(**kw)
         from .distributed import Slab
@@ -421,7 +423,8 @@ class Simulation:
         if self.slab is not None:  # this rank's block: its lattice corner (the grains voxelised in its coordinates)
             origin[2] += self.slab.offset * self.units.dx
         self.psm = PsmLattice(geo, n, self.units.dx, self.units.dt, origin=tuple(origin),
-                              subsamples=self.scene.fluid.solid_subsamples, max_radius_m=float(np.max(radii)))
+                              subsamples=self.scene.fluid.solid_subsamples, max_radius_m=float(np.max(radii)),
+                              surface=self.scene.particles.surface if geo.moving_solids else "psm")
         self._pos = wp.array(self.grain_positions.astype(np.float32), dtype=wp.vec3, device=d)
         self._vel = wp.zeros(n, dtype=wp.vec3, device=d)
         self._omega = wp.zeros(n, dtype=wp.vec3, device=d)

@@ -64,16 +64,20 @@ def _v3(a, device):
 
 
 def sphere_psm(shape, centres, radii, subsamples=4, periodic=(True, True, True), velocities=None, omegas=None,
-               device="cpu", tau=1.0, **model_kw):
+               device="cpu", tau=1.0, surface="psm", **model_kw):
     """A PSM fluid model of ``shape`` with spheres voxelised at ``centres`` (lattice units).
 
+    surface : "psm", or "bounce_back" (Ladd's staircase of moving grains: moving_solids and no
+    partially saturated weight, as particles.surface = "bounce_back" builds it).
     Returns (model, psm) with dx = dt = 1 (positions are in cells).
     """
     centres = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
     radii = np.asarray(radii, dtype=np.float64).reshape(-1)
     n = len(radii)
+    if surface == "bounce_back":
+        model_kw = {**model_kw, "moving_solids": True, "psm_weighting": "none"}
     model = FluidModel(shape=shape, tau=tau, psm=True, periodic=periodic, device=device, **model_kw)
-    psm = PsmLattice(model, n, dx=1.0, dt=1.0, subsamples=subsamples, max_radius_m=float(radii.max()))
+    psm = PsmLattice(model, n, dx=1.0, dt=1.0, subsamples=subsamples, max_radius_m=float(radii.max()), surface=surface)
     d = model.device
     vel = np.zeros((n, 3)) if velocities is None else velocities
     om = np.zeros((n, 3)) if omegas is None else omegas
@@ -248,7 +252,7 @@ def cubic_array_scene(arrangement, solid_fraction, cells_per_diameter, precision
 
 
 def dragged_sphere(box=32, radius=4.0, u=(0.004, 0.0, 0.0), tau=1.0, steps=3000, average=500, subsamples=4,
-                   precision="fp32", psm_omega="particle", device="cpu", moving_solids=True):
+                   precision="fp32", psm_omega="particle", device="cpu", moving_solids=True, surface="psm"):
     """A sphere dragged at constant velocity through a fully periodic box of fluid at rest.
 
     The sphere is re-voxelised at its new position every step.  In a periodic box the drag
@@ -269,7 +273,7 @@ def dragged_sphere(box=32, radius=4.0, u=(0.004, 0.0, 0.0), tau=1.0, steps=3000,
     # a nonzero placeholder compiles the Guo-forcing branch; the value is set every step
     model, psm = sphere_psm((n, n, n), [[n / 2.0] * 3], [radius], subsamples=subsamples, velocities=[u],
                             device=device, tau=tau, precision=precision, psm_omega=psm_omega,
-                            body_force=(1e-30, 0.0, 0.0), moving_solids=moving_solids)
+                            body_force=(1e-30, 0.0, 0.0), moving_solids=moving_solids, surface=surface)
     d = model.device
     solver = FluidSolver(model)
     a_st, b_st = model.state(), model.state()
@@ -279,6 +283,8 @@ def dragged_sphere(box=32, radius=4.0, u=(0.004, 0.0, 0.0), tau=1.0, steps=3000,
     pos = np.full(3, n / 2.0)
     eps = psm.solid_fraction().astype(np.float64)
     fluid_weight = float(np.sum(1.0 - _nt_b(eps, tau)))
+    if surface == "bounce_back":  # no partial weights: the fluid cells are those that are not placeholders
+        fluid_weight = float(np.sum(model.flags.numpy() <= 1))
     model.body_force = (0.0, 0.0, 0.0)
     hist = []
     for s in range(steps):
@@ -319,7 +325,7 @@ def _nt_b(eps, tau):
 
 
 def spinning_sphere(box=32, radius=4.0, omega=(0.0, 0.0, 5e-4), tau=1.0, steps=2000, average=200, subsamples=4,
-                    precision="fp32", psm_omega="particle", device="cpu", moving_solids=True):
+                    precision="fp32", psm_omega="particle", device="cpu", moving_solids=True, surface="psm"):
     """A sphere spinning in place in a periodic box: torque vs the rotlet 8 π μ a³ Ω.
 
     The periodic images change it by O(φ) (the rotlet's gradient at a neighbour, a³/L³); not
@@ -331,7 +337,7 @@ def spinning_sphere(box=32, radius=4.0, omega=(0.0, 0.0, 5e-4), tau=1.0, steps=2
     nu = (tau - 0.5) / 3.0
     c = np.full(3, n / 2.0)
     model, psm = sphere_psm((n, n, n), [c], [radius], subsamples=subsamples, omegas=[om], device=device, tau=tau,
-                            precision=precision, psm_omega=psm_omega, moving_solids=moving_solids)
+                            precision=precision, psm_omega=psm_omega, moving_solids=moving_solids, surface=surface)
     solver = FluidSolver(model)
     a_st, b_st = model.state(), model.state()
     tq, fs = [], []
@@ -358,7 +364,7 @@ def spinning_sphere(box=32, radius=4.0, omega=(0.0, 0.0, 5e-4), tau=1.0, steps=2
 
 def momentum_exchange_conservation(box=16, radius=3.0, density_ratio=2.65, u_fluid=0.01, u_particle=(0.01, 0.004, 0.0),
                                    steps=500, tau=0.8, precision="fp64", subsamples=4, seed=1, psm_omega="source",
-                                   device="cpu", moving_solids=False, virtual_mass=0.0):
+                                   device="cpu", moving_solids=False, virtual_mass=0.0, surface="psm"):
     """A free sphere and fluid in a closed, fully periodic box, no external force.
 
     The fluid starts at equilibrium with a random (zero-mean is not required) velocity field,
@@ -370,6 +376,7 @@ def momentum_exchange_conservation(box=16, radius=3.0, density_ratio=2.65, u_flu
     virtual_mass: C_v of the scenes' update (m + m_v) Δv = F + m_v Δv_prev, m_v = C_v V (fluid
     density 1); its terms telescope, so P + m_v Δv_last is what stays constant (the momentum "in
     flight"): max_rel_drift counts it, max_rel_drift_uncounted does not.
+    surface: "psm", or "bounce_back" (Ladd's staircase, :func:`sphere_psm`; implies moving_solids).
 
     Returns dict(p0, p_end, max_rel_drift (max_t |P(t) − P(0)| / scale), scale (|m v_0| + Σ|ρ u| of the fluid),
     particle_momentum_change (|m v_end − m v_0| / scale: the exchange was not trivial), mass_drift).
@@ -380,7 +387,7 @@ def momentum_exchange_conservation(box=16, radius=3.0, density_ratio=2.65, u_flu
     up = np.asarray(u_particle, dtype=np.float64)
     c = np.full(3, n / 2.0) + rng.random(3)
     model, psm = sphere_psm((n, n, n), [c], [radius], subsamples=subsamples, velocities=[up], device=device, tau=tau,
-                            precision=precision, psm_omega=psm_omega, moving_solids=moving_solids)
+                            precision=precision, psm_omega=psm_omega, moving_solids=moving_solids, surface=surface)
     d = model.device
     # a smooth random velocity field (a few Fourier modes) plus a uniform part
     z, y, x = np.meshgrid(*(np.arange(n) + 0.5,) * 3, indexing="ij")
