@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Issues 45 and 46 on a GPU (docs/performance.md "512³ image", docs/accuracy.md E4 and the cubic arrays), run
 # from the repository root with warp-lang importable; results to $OUT. Each stage has its own timeout.
-# usage: bash scripts/gpu_samples.sh STAGE...   stages: image512, e4, tencate (E1-E3), arrays
+# usage: bash scripts/gpu_samples.sh STAGE...   stages: image512, e4, tencate (E1-E3), staircase (E1-E4 with
+# particles.surface = "bounce_back", C_v 2), arrays
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 for stage in "$@"; do
@@ -19,6 +20,12 @@ for stage in "$@"; do
         timeout ${TC_S:-100} python3 scripts/ten_cate.py $2 $3 --experiment $1 --device cuda:0 2>&1 \
           | grep -v "^Module\|^Warp\|^   \|  t = " | tail -4
       done | tee "$OUT/tencate.txt" ;;
+    staircase)
+      for r in ${SC_RUNS:-"E1 12 1.0" "E2 12 0.7" "E3 12 0.58" "E4 12 0.53" "E1 16 1.0" "E2 16 0.7" "E3 16 0.58" "E4 16 0.55"}; do
+        set -- $r
+        timeout ${SC_S:-100} python3 scripts/ten_cate.py $2 $3 particles.surface=bounce_back particles.virtual_mass=2 \
+          --experiment $1 --device cuda:0 2>&1 | grep -v "^Module\|^Warp\|^   \|  t = " | tail -4
+      done | tee "$OUT/staircase.txt" ;;
     arrays)
       timeout ${ARR_S:-150} python3 scripts/cubic_arrays.py sc,bcc,fcc 0.027 16 --device cuda:0 2>&1 \
         | grep "cells/d" | tee "$OUT/arrays.txt" ;;

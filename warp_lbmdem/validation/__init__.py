@@ -561,10 +561,16 @@ def _dragged(quick, device, precision):
         box, a, u, steps, avg, tol = 32, 4.0, 0.004, 2000, 200, 0.15
     else:
         box, a, u, steps, avg, tol = 48, 6.0, 0.003, 4000, 400, 0.05
-    r = dragged_sphere(box=box, radius=a, u=(u, 0.0, 0.0), steps=steps, average=avg, precision=p, device=device)
-    return [row(f"dragged_sphere[a={a:g}]", "|F·Û| / (6πμaU(1−φ)K_Hasimoto(φ))", r["ratio"], 1.0,
-                "Stokes drag × Hasimoto 1959 periodic correction", tol,
-                settings=f"{box}³, U {u}, Re {r['re']:.2g}, {steps} steps, {p}")]
+    rows = []
+    # the scenes' surface of moving grains (PSM), and (full only) Ladd's staircase, particles.surface = "bounce_back"
+    for surface in ("psm",) if quick else ("psm", "bounce_back"):
+        r = dragged_sphere(box=box, radius=a, u=(u, 0.0, 0.0), steps=steps, average=avg, precision=p, device=device,
+                           surface=surface)
+        rows.append(row(f"dragged_sphere[a={a:g}]" + ("" if surface == "psm" else "[staircase]"),
+                        "|F·Û| / (6πμaU(1−φ)K_Hasimoto(φ))", r["ratio"], 1.0,
+                        "Stokes drag × Hasimoto 1959 periodic correction", tol,
+                        settings=f"{box}³, U {u}, Re {r['re']:.2g}, {steps} steps, {p}, particles.surface = '{surface}'"))
+    return rows
 
 
 @case("spinning_sphere", "coupling", "sphere spinning in place: torque vs the rotlet 8πμa³Ω")
@@ -596,6 +602,13 @@ def _momentum(quick, device, precision):
                         settings=f"16³, a 3, ρ_s/ρ_f 2.65, bounce-back interior, particle Ω^s, particle Δp/scale "
                                  f"{r['particle_momentum_change']:.2f}"
                                  + ("" if cv == 0.0 else f", without m_v ΔU_last {r['max_rel_drift_uncounted']:.1e}")))
+    # Ladd's staircase surface (particles.surface = "bounce_back"): link momenta at the midpoints only
+    r = momentum_exchange_conservation(box=16, radius=3.0, steps=500, precision=p, psm_omega="particle",
+                                       moving_solids=True, device=device, virtual_mass=1.0, surface="bounce_back")
+    rows.append(row(f"momentum_conservation[{p}][staircase]", "max |P(t) − P(0)| / scale over 500 steps, P with "
+                    "m_v ΔU_last", r["max_rel_drift"], 0.0, "conserved", tol, absolute=True,
+                    settings=f"16³, a 3, ρ_s/ρ_f 2.65, particles.surface = 'bounce_back', C_v 1, particle Δp/scale "
+                             f"{r['particle_momentum_change']:.2f}"))
     return rows
 
 
