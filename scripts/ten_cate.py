@@ -2,7 +2,7 @@
 32; warp_lbmdem.references.SETTLING_EXPERIMENTS): the scene settling_sphere (which reproduces E4: its
 oil, sphere, box and release height; E1-E3 are the same in their oils, validation.cases_moving.
 SETTLING_OILS) at a chosen resolution and τ, run towards the floor; prints the largest settling speed
-against the experiment's u_max and, where a digitised history is at hand (E1, E4), the comparison with
+against the experiment's u_max and, where a digitised history is at hand (all four), the comparison with
 it, as docs/accuracy.md quotes them.
 
 usage: python scripts/ten_cate.py CELLS_PER_DIAMETER TAU [key=value ...] [--experiment E1|E2|E3|E4] [--device D]

@@ -139,10 +139,29 @@ def test_largest_settling_speed_reads_the_displacement_not_the_ripple():
     tu = np.concatenate([np.arange(0.0, 1.0, 0.001), np.arange(1.0, 3.3, 0.02)])
     gu = np.interp(tu, t, gap)
     assert largest_settling_speed(tu, gu, d) == pytest.approx(v0, rel=5e-3)
-    # E2 and E3 have u_max only: compared on the largest speed alone
-    e2 = settling_experiment("ten_cate_2002_E2")
+    # an experiment with u_max only (E2 without its record): compared on the largest speed alone
+    e2 = {k: v for k, v in settling_experiment("ten_cate_2002_E2").items() if k not in ("t_s", "velocity_m_s")}
     c = compare_settling_history(t, 0.05718 / v0 * w, e2, gap_m=0.12 - 0.05718 / v0 * (0.12 - gap))
     assert c["max_velocity_error"] == pytest.approx(0.0, abs=3e-3) and "history_mean_error" not in c
+
+
+def test_ten_cate_e2_e3_records():
+    """E2's and E3's digitised velocity records (the APES project's): E3's largest speed agrees with
+    Table 2's u_max within 1 %, so its history is checked (as E4's); E2's plateaus 4.4 % above it and is
+    compared and reported only.  Both integrate to about the 8 d there were to fall, and both windows
+    end where the record is more than 2 d above the floor."""
+    for name, rise, checked in (("ten_cate_2002_E2", 0.044, False), ("ten_cate_2002_E3", -0.006, True),
+                                ("ten_cate_2002_E4", 0.007, True), ("ten_cate_2002_E1", 0.064, False)):
+        e = settling_experiment(name)
+        te, ve = e["t_s"], e["velocity_m_s"]
+        assert ve.max() / e["max_velocity_m_s"] - 1.0 == pytest.approx(rise, abs=0.002), name
+        assert bool(e.get("history_checked")) == checked, name
+        if name in ("ten_cate_2002_E2", "ten_cate_2002_E3"):
+            assert te[0] == 0.0 and ve[0] == 0.0 and np.all(np.diff(te) >= 0.0)
+            fall = np.concatenate([[0.0], np.cumsum(np.diff(te) * 0.5 * (ve[1:] + ve[:-1]))])
+            assert 8.1 * 0.015 < fall[-1] < 8.4 * 0.015, name
+            gap_d = 8.0 - fall / 0.015
+            assert np.interp(e["window_s"][1], te, gap_d) > 2.0, name
 
 
 def test_release_velocity_bbo_limits():

@@ -26,7 +26,10 @@ _DATA = Path(__file__).resolve().parent / "data"
 # "max_velocity_m_s" is the largest settling speed the paper's Table 2 gives (u_max; the figures as
 # waLBerla's SettlingSphere benchmark quotes them).  Where a digitised history is at hand ("file": the
 # sphere's measured vertical velocity; "position_file": its gap to the floor), "window_s" is the span
-# it is compared over (after the first samples, before the floor).
+# it is compared over (after the first samples, before the floor).  "history_checked": the velocity record
+# is held to the issue's 5 % (validation) because its largest speed agrees with the paper's own u_max
+# within 1 % (E3 −0.6 %, E4 +0.7 %); E1's and E2's records reach 6.4 % and 4.4 % above it, and are
+# compared and reported only.
 _TEN_CATE_BOX = {"diameter_m": 0.015, "solid_density_kg_m3": 1120.0, "box_m": (0.100, 0.100, 0.160),
                  "release_height_m": 0.1275}
 SETTLING_EXPERIMENTS = {
@@ -43,15 +46,23 @@ SETTLING_EXPERIMENTS = {
         floor_time_s=4.1, window_s=(0.15, 2.5)),
     "ten_cate_2002_E2": dict(
         _TEN_CATE_BOX, fluid_density_kg_m3=965.0, dynamic_viscosity_pa_s=0.212, max_velocity_m_s=0.05718,
-        source="ten Cate et al. (2002) experiment E2 (Re 4.1): u_max of their Table 2"),
+        source="ten Cate et al. (2002) experiment E2 (Re 4.1): u_max of their Table 2; velocity history "
+               "digitised by the APES project",
+        # the record plateaus 4.4 % above u_max (5.97 cm/s at 1.98 s) and integrates to a fall of 8.3 d
+        # (8.0 d were there); the window ends where it is 2 d above the floor (1.73 s), as E1's
+        file="ten_cate_2002_E2.csv", floor_time_s=2.5, window_s=(0.15, 1.7)),
     "ten_cate_2002_E3": dict(
         _TEN_CATE_BOX, fluid_density_kg_m3=962.0, dynamic_viscosity_pa_s=0.113, max_velocity_m_s=0.087269,
-        source="ten Cate et al. (2002) experiment E3 (Re 11.6): u_max of their Table 2"),
+        source="ten Cate et al. (2002) experiment E3 (Re 11.6): u_max of their Table 2; velocity history "
+               "digitised by the APES project",
+        # the record's largest speed is 0.6 % below u_max, and it integrates to 8.2 d; the window ends
+        # where it is 2 d above the floor (1.22 s)
+        file="ten_cate_2002_E3.csv", floor_time_s=1.64, window_s=(0.15, 1.2), history_checked=True),
     "ten_cate_2002_E4": dict(
         _TEN_CATE_BOX, fluid_density_kg_m3=960.0, dynamic_viscosity_pa_s=0.058, max_velocity_m_s=0.12224,
         source="ten Cate et al. (2002) experiment E4 (Re 32): u_max of their Table 2; velocity history "
                "digitised by the Lethe project",
-        file="ten_cate_2002_E4.csv", floor_time_s=1.09, window_s=(0.15, 1.05)),
+        file="ten_cate_2002_E4.csv", floor_time_s=1.09, window_s=(0.15, 1.05), history_checked=True),
 }
 # the largest speed is read from the sphere's displacement over this span (s), so that the ripple of
 # its sampled velocity as it crosses lattice cells (about 1.4 % at 6-9 cells/d) does not lift it

@@ -6,6 +6,7 @@ Used by ``lbmdem validate`` (registered below) and by ``tests/test_coupled.py``.
 import math
 from functools import lru_cache
 
+from ..references import settling_experiment
 from ..scene import load_scene
 from ..simulation import Simulation
 from ..units import LatticeUnits
@@ -73,7 +74,8 @@ def run_settling(quick=True, device=None, precision=None, extra=(), experiment="
 
     ``experiment="E1"``, ``"E2"`` or ``"E3"``: the same sphere, box and release in that experiment's oil
     (``SETTLING_OILS``), at 9 cells/d (6 with ``quick``), run until it is within a diameter of the floor;
-    compared with the experiment's u_max (E1's digitised histories are compared too, over 0.15-2.5 s).
+    compared with the experiment's u_max and its digitised records (references.SETTLING_EXPERIMENTS:
+    E1 over 0.15-2.5 s, E2 0.15-1.7 s, E3 0.15-1.2 s; only E3's is held to a tolerance, in validate).
     """
     if experiment in SETTLING_OILS:
         oil, t_fall = SETTLING_OILS[experiment]
@@ -141,7 +143,7 @@ def _settling_case(quick, device, precision):
 
 
 @case("settling_sphere_re", "coupling", "the same sphere in ten Cate et al.'s other oils (E1-E3, Re 1.5-11.6) vs "
-      "their measured largest speeds", heavy=True)
+      "their measured largest speeds (and E3's velocity history)", heavy=True)
 def _settling_re_case(quick, device, precision):
     rows = []
     for ex in SETTLING_OILS:
@@ -150,12 +152,30 @@ def _settling_re_case(quick, device, precision):
         e = res.extra.get("experiment")
         if e is None:
             raise RuntimeError(f"the {ex} run did not come within a diameter of the floor ({res.steps} steps)")
-        rows.append(row(f"settling_sphere_{ex}", f"largest settling speed ({e['max_velocity_rule']}) (m/s)",
+        settings = (f"{sim.scene.domain.cells_per_diameter} cells/d, tau {sim.scene.fluid.tau:g}, box {sim.shape}, "
+                    f"Re {res.extra['terminal_reynolds']:.3g}")
+        name = f"settling_sphere_{ex}"
+        rows.append(row(name, f"largest settling speed ({e['max_velocity_rule']}) (m/s)",
                         e["max_velocity_m_s"], e["experiment_max_velocity_m_s"], e["experiment_source"],
-                        SETTLING_RE_QUICK_TOL if quick else SETTLING_MAX_TOL,
-                        device=device, settings=f"{sim.scene.domain.cells_per_diameter} cells/d, tau {sim.scene.fluid.tau:g}, "
-                                                 f"box {sim.shape}, Re {res.extra['terminal_reynolds']:.3g}"))
+                        SETTLING_RE_QUICK_TOL if quick else SETTLING_MAX_TOL, device=device, settings=settings))
+        if settling_experiment(e["experiment"]).get("history_checked"):  # (E3: its record agrees with its u_max)
+            rows += _history_rows(name, e, SETTLING_RE_QUICK_TOL if quick else SETTLING_HISTORY_TOL, device, settings)
     return rows
+
+
+def _history_rows(name, e, tol, device, settings):
+    """The velocity-history rows of a run compared with a measured record (a failed row where the run
+    reached the floor before the record's window ended)."""
+    src = e["experiment_source"]
+    window = f"{e['window_s'][0]:g}-{e['window_s'][1]:g} s"
+    if not e.get("history_covered", True):
+        return [row(name, f"velocity history {window}: covered by the run", 0.0, 1.0, src, 0.0,
+                    absolute=True, device=device, settings=settings,
+                    note=f"the run reached the floor before {e['window_s'][1]:g} s")]
+    return [row(name, f"velocity history {window}: mean of model / experiment - 1",
+                e["history_mean_error"], 0.0, src, tol, absolute=True, device=device, settings=settings),
+            row(name, f"velocity history {window}: largest difference / measured u_max",
+                e["history_largest_difference"], 0.0, src, tol, absolute=True, device=device, settings=settings)]
 
 
 def _settling_rows(name, sim, res, device):
@@ -166,20 +186,9 @@ def _settling_rows(name, sim, res, device):
         raise RuntimeError("the settling run never came within a diameter of the floor (it stopped after "
                            f"{res.steps} steps), or the scene reproduces no measured experiment")
     src = e["experiment_source"]
-    window = f"{e['window_s'][0]:g}-{e['window_s'][1]:g} s"
     rows = [row(name, f"largest settling speed ({e['max_velocity_rule']}) (m/s)", e["max_velocity_m_s"],
                 e["experiment_max_velocity_m_s"], src, SETTLING_MAX_TOL, device=device, settings=settings)]
-    if not e.get("history_covered", True):  # it reached the floor before the window's end: a failed row
-        rows.append(row(name, f"velocity history {window}: covered by the run", 0.0, 1.0, src, 0.0,
-                        absolute=True, device=device, settings=settings,
-                        note=f"the run reached the floor before {e['window_s'][1]:g} s"))
-    else:
-        rows += [row(name, f"velocity history {window}: mean of model / experiment - 1",
-                     e["history_mean_error"], 0.0, src, SETTLING_HISTORY_TOL, absolute=True, device=device,
-                     settings=settings),
-                 row(name, f"velocity history {window}: largest difference / measured u_max",
-                     e["history_largest_difference"], 0.0, src, SETTLING_HISTORY_TOL, absolute=True, device=device,
-                     settings=settings)]
+    rows += _history_rows(name, e, SETTLING_HISTORY_TOL, device, settings)
     rows.append(row(name, "terminal velocity (m/s)",
                     ex["terminal_velocity_m_s"], ex["reference_velocity_m_s"], ex["reference_source"],
                     SETTLING_DRAG_LAW_TOL, device=device, settings=settings,
