@@ -1218,6 +1218,8 @@ def make_step_kernel(cfg: StepConfig):
                         if psm_particle[entry, k] >= 0 and psm_eps[entry, k] > big:
                             big = psm_eps[entry, k]
                             sr = k
+                    if sr < 0:  # no grain's ε here (it moved on): the grain of this cell's moving-wall links
+                        sr = s0
                     flags[cell] = wp.uint8(0)
             for k in range(K):
                 bk = b_slot[k]

@@ -36,7 +36,7 @@ def test_settling_sphere_prints_its_terminal_velocity_not_a_porosity(tmp_path, c
     assert out[0].startswith("largest settling speed = 0.1238 m/s   experiment = 0.1232 m/s (+0.5%)")
     assert "mean -1.6%, largest difference 4.1%   (ten_cate_2002_E4)" in out[0]
     assert out[1].startswith("terminal velocity = 0.0123 m/s")
-    # an experiment with its largest speed only (E2, E3): no history in the line
+    # a comparison without history keys (an experiment with its largest speed only): no history in the line
     r.extra["experiment"] = {"experiment": "ten_cate_2002_E2", "max_velocity_m_s": 0.0585,
                              "experiment_max_velocity_m_s": 0.05718, "max_velocity_error": 0.0235}
     assert main(["run", "settling_sphere", "--out", str(tmp_path / "r3"), "--quiet"]) == 0

@@ -315,3 +315,18 @@ def test_settling_run_starts_at_release_position_and_stops_below_stop_height():
     assert h[-1] < 0.045 <= h[-2]
     x = sim.dem_state.position.numpy()[0]
     assert x[0] == pytest.approx(0.027, abs=1e-3) and x[1] == pytest.approx(0.03, abs=1e-3)
+
+
+def test_history_rows_pass_fail_and_uncovered():
+    """The velocity-history rows of the settling cases: two rows held to the tolerance when the run
+    covered the record's window (each fails on its own), one failed row when it reached the floor first."""
+    from warp_lbmdem.validation.cases_moving import _history_rows
+
+    e = {"experiment_source": "ten Cate", "window_s": (0.15, 1.2), "history_covered": True,
+         "history_mean_error": 0.02, "history_largest_difference": 0.041}
+    rows = _history_rows("settling_sphere_E3", e, 0.05, "cpu", "")
+    assert [r.passed for r in rows] == [True, True]
+    assert [r.passed for r in _history_rows("x", {**e, "history_mean_error": -0.06}, 0.05, "cpu", "")] == [False, True]
+    assert [r.passed for r in _history_rows("x", {**e, "history_largest_difference": 0.051}, 0.05, "cpu", "")] == [True, False]
+    short = _history_rows("x", {"experiment_source": "s", "window_s": (0.15, 1.2), "history_covered": False}, 0.05, "cpu", "")
+    assert len(short) == 1 and not short[0].passed and "1.2 s" in short[0].note

@@ -493,3 +493,27 @@ def test_staircase_dragged_sphere_stokes_hasimoto():
                           device=DEVICE)
     assert r["drag_along"] < 0
     assert abs(r["ratio"] - 1.0) < 0.03
+
+
+def test_staircase_slot_zero_is_the_grain_holding_the_centre():
+    # two overlapping spheres: each covered cell's slot 0 (whose velocity its moving walls take) is the
+    # grain that holds the cell's centre deepest; in one of these cells the other grain has the larger ε
+    # (the fraction rule's pick would fail there)
+    n = 20
+    c = np.array([[8.023, 10.118, 10.36], [5.705, 6.395, 10.677]])
+    a = np.array([3.0, 2.9])
+    model, psm = cc.sphere_psm((n, n, n), c, a, surface="bounce_back", device=DEVICE)
+    flags = model.flags.numpy()
+    idx = psm.arrays.psm_index.numpy()
+    part = psm.arrays.psm_particle.numpy()
+    eps = psm.arrays.psm_eps.numpy()
+    cells = np.flatnonzero(np.isin(flags, (2, 4)))
+    assert len(cells) > 150
+    e = idx[cells]
+    x, y, z = cells % n + 0.5, (cells // n) % n + 0.5, cells // (n * n) + 0.5
+    d = np.stack([x, y, z], 1)[:, None, :] - c[None, :, :]
+    d -= n * np.round(d / n)  # minimum image
+    deepest = np.argmax(a[None, :] - np.linalg.norm(d, axis=2), axis=1)
+    np.testing.assert_array_equal(part[e, 0], deepest)
+    by_eps = part[e, np.argmax(np.where(part[e] >= 0, eps[e], -1.0), axis=1)]
+    assert np.sum(by_eps != deepest) >= 1

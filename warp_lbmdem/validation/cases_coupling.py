@@ -284,7 +284,7 @@ def dragged_sphere(box=32, radius=4.0, u=(0.004, 0.0, 0.0), tau=1.0, steps=3000,
     eps = psm.solid_fraction().astype(np.float64)
     fluid_weight = float(np.sum(1.0 - _nt_b(eps, tau)))
     if surface == "bounce_back":  # no partial weights: the fluid cells are those that are not placeholders
-        fluid_weight = float(np.sum(model.flags.numpy() <= 1))
+        fluid_weight = float(np.sum(model.flags.numpy() == 0))
     model.body_force = (0.0, 0.0, 0.0)
     hist = []
     for s in range(steps):
