@@ -22,7 +22,15 @@ FULLY_COVERED = 1.0 - 1e-6  # ε above which a cell of a fixed grain becomes a b
 MOVING_SURFACES = ("psm", "bounce_back")
 CENTRE_RULE_MARGIN = 0.75  # cells listed beyond a surface with the centre rule (> √2/2, see PsmLattice)
 
-__all__ = ["PsmLattice", "FixedSolidFraction"]
+
+def moving_surface_model_kw(surface):
+    """The FluidModel settings a moving-grain surface needs beyond the PSM's: Ladd's staircase
+    ("bounce_back") has moving bounce-back nodes and no partially saturated weight."""
+    if surface not in MOVING_SURFACES:
+        raise SceneError(f"particles.surface must be one of {MOVING_SURFACES}, got {surface!r}")
+    return {"moving_solids": True, "psm_weighting": "none"} if surface == "bounce_back" else {}
+
+__all__ = ["PsmLattice", "FixedSolidFraction", "moving_surface_model_kw"]
 
 FORCE_CHUNK = 8  # entries summed per thread before an atomic (vk.hydrodynamic_force)
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from .coupling import PsmLattice
+from .coupling import PsmLattice, moving_surface_model_kw
 from .kernels import integrate as ki
 from .kernels import voxelize as vk
 from .errors import LbmDemError, SceneError, StabilityError
@@ -321,8 +321,8 @@ class Simulation:
         """The builders' FluidModel: the whole lattice on one rank; on several ranks (``comm``) this rank's
         block of z-layers with its halos (:class:`warp_lbmdem.distributed.Slab`), after refusing what does
         not run on several ranks."""
-        if kw.get("moving_solids") and self.scene.particles.surface == "bounce_back":
-            kw["psm_weighting"] = "none"  # Ladd's staircase: the listed cells are fluid or moving nodes
+        if kw.get("moving_solids"):  # the moving grains' surface (Ladd's staircase: no partial weight)
+            kw.update(moving_surface_model_kw(self.scene.particles.surface))
         if self.comm is None:
             return FluidModel(**kw)
         from .distributed import Slab

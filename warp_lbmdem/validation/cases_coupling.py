@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from ..coupling import PsmLattice
+from ..coupling import PsmLattice, moving_surface_model_kw
 from ..lbm import FluidModel, FluidSolver
 
 __all__ = [
@@ -74,8 +74,7 @@ def sphere_psm(shape, centres, radii, subsamples=4, periodic=(True, True, True),
     centres = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
     radii = np.asarray(radii, dtype=np.float64).reshape(-1)
     n = len(radii)
-    if surface == "bounce_back":
-        model_kw = {**model_kw, "moving_solids": True, "psm_weighting": "none"}
+    model_kw = {**model_kw, **moving_surface_model_kw(surface)}
     model = FluidModel(shape=shape, tau=tau, psm=True, periodic=periodic, device=device, **model_kw)
     psm = PsmLattice(model, n, dx=1.0, dt=1.0, subsamples=subsamples, max_radius_m=float(radii.max()), surface=surface)
     d = model.device

@@ -6,7 +6,7 @@ Used by ``lbmdem validate`` (registered below) and by ``tests/test_coupled.py``.
 import math
 from functools import lru_cache
 
-from ..references import settling_experiment
+from ..references import SETTLING_EXPERIMENTS
 from ..scene import load_scene
 from ..simulation import Simulation
 from ..units import LatticeUnits
@@ -158,7 +158,7 @@ def _settling_re_case(quick, device, precision):
         rows.append(row(name, f"largest settling speed ({e['max_velocity_rule']}) (m/s)",
                         e["max_velocity_m_s"], e["experiment_max_velocity_m_s"], e["experiment_source"],
                         SETTLING_RE_QUICK_TOL if quick else SETTLING_MAX_TOL, device=device, settings=settings))
-        if settling_experiment(e["experiment"]).get("history_checked"):  # (E3: its record agrees with its u_max)
+        if SETTLING_EXPERIMENTS[e["experiment"]].get("history_checked"):  # (E3: its record agrees with its u_max)
             rows += _history_rows(name, e, SETTLING_RE_QUICK_TOL if quick else SETTLING_HISTORY_TOL, device, settings)
     return rows
 
