@@ -48,7 +48,7 @@ def main(argv=None):
     if os.path.exists(a.packing):
         pk = Packing.load(a.packing)
     else:
-        pk = scene_packing(load_scene(a.scene), device=a.device)
+        pk = scene_packing(load_scene(a.scene))
         pk.save(a.packing)
     out = open(a.out, "a") if a.out else sys.stdout
     for b in a.boundaries.split(","):

@@ -394,7 +394,7 @@ def packing_file(tmp_path_factory):
     from warp_lbmdem.simulation import scene_packing
 
     path = tmp_path_factory.mktemp("packing") / "pk240.npz"
-    scene_packing(load_scene("default", overrides=["particles.count=240"]), device="cpu").save(path)
+    scene_packing(load_scene("default", overrides=["particles.count=240"])).save(path)
     return path
 
 

@@ -123,7 +123,7 @@ def test_unpackable_count_is_refused_before_any_dem_step(monkeypatch):
     assert bed_depth_estimate(need, d, 0.4, **shape)[2] >= 2.0 > bed_depth_estimate(need - 1, d, 0.4, **shape)[2]
     monkeypatch.setattr(packing, "pack", lambda *a, **k: pytest.fail("a deposition was started"))
     with pytest.raises(SceneError, match=rf"particles.count = 200 .* set particles.count ≥ {need}"):
-        scene_packing(load_scene("default", overrides=["particles.count=200", "particles.seed=0"]), device="cpu")
+        scene_packing(load_scene("default", overrides=["particles.count=200", "particles.seed=0"]))
 
 
 @pytest.mark.slow

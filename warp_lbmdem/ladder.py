@@ -94,7 +94,7 @@ def run_ladder(scene, out_dir, device=None, resume=False, overwrite=False, progr
             # (several MPI ranks: rank 0's folder decides; lead_value is the value itself on one rank)
             packing = lead_value(Packing.load(pk_file) if (resume and pk_file.exists()) else None)
             if packing is None:
-                packing = scene_packing(scene, device=device, log=log)
+                packing = scene_packing(scene, log=log)
                 packing.save(pk_file)
         rows = []
         fields = None

@@ -456,7 +456,7 @@ class FluidSolver:
         arithmetic per cell (bit-identical populations).  "lists" (or True): two grain kernels, one
         over the placeholders and one over the other entries (``PsmCoupling.covered_cells``,
         ``grain_cells``); "grain": one grain kernel over the whole list; False or "off": the fused
-        kernel.  Default (None): ``FluidSolver.moving_split_default``, or the environment variable
+        kernel (the default).  Default (None): ``FluidSolver.moving_split_default``, or the environment variable
         ``LBMDEM_MOVING_SPLIT`` (``off`` or 0, ``grain``, ``lists``).  A block of a split lattice
         (``owned``) runs fused.
     owned : (z_lo, z_hi), the z-layers a step updates (default: all).  A block of a lattice split
@@ -472,10 +472,10 @@ class FluidSolver:
     # for the link mask) made the frozen bed's kernel slower on an H100, 1.000 against 0.774 ms
     # (docs/performance.md, entries 19, 21); kept as an option, bit-identical to the pull
     bounce_slots_default = False
-    # moving grains step in three kernels: a lean one over the cells with no partially saturated entry,
-    # one over the placeholders and one over the other entries (docs/performance.md, "The moving-grain
-    # step on paper", entry 27); bit-identical to the fused kernel ("off")
-    moving_split_default = "lists"
+    # moving grains step in one fused kernel: the split into three kernels (a lean one over the cells with
+    # no partially saturated entry, one over the placeholders, one over the other entries) is bit-identical
+    # but measured slower on an H100 and on the CPU (docs/performance.md); kept as an option ("lists", "grain")
+    moving_split_default = "off"
 
     def __init__(self, model: FluidModel, threads=None, compact=None, bounce_slots=None, owned=None,
                  hash_offset=None, moving_split=None):

@@ -572,6 +572,7 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
         payload["scene_resolved"] = scene_to_dict(scene)
         payload["warp_version"] = wp.__version__
         payload["device_name"] = sim.device.name
+        payload["packing_sha256"] = pk_hash  # which bed: the same scene and seed give the same hash on every device
         folder.write_json("results.json", payload)
         folder.finish()
     return results, Path(out_dir)

@@ -236,7 +236,7 @@ class Simulation:
 
     def _get_packing(self):
         if self.packing is None:
-            self.packing = scene_packing(self.scene, device=self.device, log=self.log)
+            self.packing = scene_packing(self.scene, log=self.log)
         return self.packing
 
     def _bed_height(self, pos, radii):
@@ -1210,20 +1210,22 @@ class Simulation:
         }
 
 
-def scene_packing(scene, device=None, log=None):
+def scene_packing(scene, log=None):
     """The packing a scene asks for: read from ``particles.file``, or deposited by DEM from its size classes.
 
-    On several MPI ranks rank 0 makes it and sends it to the others (a DEM deposition on a GPU adds its
-    contact forces in no fixed order: every rank must hold the same grains)."""
+    A generated bed is always deposited by the CPU's DEM, whatever device the run uses: the CPU adds the
+    contact forces in a fixed order, so a scene and its seed give the same grains, bit for bit, on every
+    device (a GPU adds them in no fixed order, and the deposition's chaos makes that another bed).  On
+    several MPI ranks rank 0 makes it and sends it to the others."""
     from .distributed import world
 
     comm = world()
     if comm is None:
-        return _scene_packing(scene, device, log)
+        return _scene_packing(scene, log)
     pk, err = None, None
     if comm.Get_rank() == 0:
         try:
-            pk = _scene_packing(scene, device, log)
+            pk = _scene_packing(scene, log)
         except SceneError as e:
             err = str(e)
     pk, err = comm.bcast((pk, err), root=0)
@@ -1232,7 +1234,7 @@ def scene_packing(scene, device=None, log=None):
     return pk
 
 
-def _scene_packing(scene, device=None, log=None):
+def _scene_packing(scene, log=None):
     from .packing import Packing, SizeDistribution, bed_depth_estimate, min_packable_count, pack
 
     log = log or (lambda msg: None)
@@ -1256,6 +1258,6 @@ def _scene_packing(scene, device=None, log=None):
                          f"leaves {max(region, 0.0):.2g} d_max between the floor and top margins "
                          f"({shape['floor_margin']:g} + {shape['top_margin']:g} d_max) for the measurement; it needs "
                          f"2 d_max: set particles.count ≥ {need} (particles.size_max_m = {dist.d_max:g} m)")
-    log(f"packing {p.count} grains to porosity {p.porosity} ...")
+    log(f"packing {p.count} grains to porosity {p.porosity} (DEM on the cpu) ...")
     return pack(target_porosity=p.porosity, n_particles=p.count, distribution=dist, lateral=scene.domain.lateral,
-                seed=p.seed, device=device, log=log, start_s=p.deposition_s, **shape)
+                seed=p.seed, device="cpu", log=log, start_s=p.deposition_s, **shape)

@@ -11,7 +11,8 @@ import warp as wp
 
 from ..lbm import FluidModel, FluidSolver
 
-__all__ = ["copy_bandwidth", "bench_lbm", "bench_coupled", "format_table", "moving_step_bytes"]
+__all__ = ["copy_bandwidth", "bench_lbm", "bench_coupled", "bench_fluidization", "bench_gradient", "coupled_scenes",
+           "fluidization_scene", "format_table", "moving_step_bytes"]
 
 
 def copy_bandwidth(device, nbytes=1 << 30, repeats=20):
@@ -281,24 +282,42 @@ def _timed_steps(sim, steps):
     return float(np.median(times)), replays, {k: v / n_split for k, v in timers.items()}
 
 
-def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, viscosity=5e-5, bed="both",
-                  storage="auto", solid_boundary="interpolated"):
-    """Packed bed (the default scene's 300-grain sand, n = 0.40): two rows.
+#: the coupled bench's fluid viscosity at 8 cells per d50 (m²/s), raised from water's so that the moving bed
+#: runs at the physical head without gradient scaling; at N cells per d50 it is scaled by 8 / N, which keeps
+#: the lattice's density difference (∝ (Δx / ν)²) that of the 8 cells/d50 bed
+COUPLED_VISCOSITY_8 = 5e-5
 
-    frozen: fluid-only path around a frozen bed — fluid-cell updates per second (cells wholly
-    inside grains are skipped) against the same lattice as an empty periodic box;
-    moving: the fully coupled loop on the same bed — seconds per fluid step split into
-    voxelise, fluid, forces and DEM sub-steps.  The fluid viscosity is raised (``viscosity``)
-    so that the moving bed runs at the physical head without gradient scaling.
-    ``bed``: "both", "frozen" or "moving" (which rows to run).
-    ``storage``: the frozen bed's ``fluid.storage`` ("auto", "lattice", "fluid"), or several joined by
-    commas, one frozen row each on the same packing and empty box.
-    ``solid_boundary``: the frozen bed's ``fluid.solid_boundary``, ``interpolated:RULE`` for one
-    ``fluid.interpolation`` (or a comma list: a row for each storage and boundary).
-    """
+
+def bench_gradient(scene, packing=None, margin=4.0):
+    """The hydraulic gradient a bench drives ``scene`` with, found before anything is allocated: the scene's
+    (its first ``flow.gradient_steps`` entry, else ``flow.hydraulic_gradient``), raised where the lattice
+    density difference it gives would be below ``margin`` times the floor that ``fluid.precision`` resolves
+    (:data:`~warp_lbmdem.units.MIN_LATTICE_DRIVE`; the margin covers the estimate of a bed not yet packed).
+    In the Darcy regime neither k nor the step's cost depends on it.  Returns (gradient, density difference)."""
+    from ..memory_plan import _bed_geometry
+    from ..units import G, MIN_LATTICE_DRIVE, LatticeUnits
+
+    f = scene.fluid
+    geo = _bed_geometry(scene, packing)
+    units = LatticeUnits.from_grain(geo.d_ref, scene.domain.cells_per_diameter, nu=f.kinematic_viscosity_m2_s,
+                                    tau=f.tau, rho=f.density_kg_m3)
+    bed_cells = math.ceil(geo.z_extent / units.dx)
+    steps = scene.flow.gradient_steps
+    i0 = float(steps[0]) if steps else float(scene.flow.hydraulic_gradient)
+    drho = units.density_difference_for_pressure(i0 * units.rho * G * bed_cells * units.dx)
+    floor = margin * MIN_LATTICE_DRIVE[f.precision][0]
+    if drho >= floor:
+        return i0, drho
+    return i0 * floor / drho, floor
+
+
+def coupled_scenes(cells_per_diameter=8, packing=None, viscosity=None, bed="both", storage="auto",
+                   solid_boundary="interpolated"):
+    """The scenes ``bench coupled`` runs, resolved and checked without allocating: a list of
+    ("frozen" | "moving", scene).  ``viscosity`` (m²/s): default :data:`COUPLED_VISCOSITY_8` × 8 /
+    ``cells_per_diameter``; each scene's gradient is :func:`bench_gradient`'s."""
     if bed not in ("both", "frozen", "moving"):
         raise ValueError(f"bench coupled: bed must be 'both', 'frozen' or 'moving', got {bed!r}")
-    from ..packing import Packing
     from ..scene import SCHEMA, load_scene
 
     storages = [x.strip() for x in str(storage).split(",") if x.strip()]
@@ -315,23 +334,59 @@ def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, vis
             raise ValueError(f"bench coupled: solid_boundary must be one of {SCHEMA['fluid.solid_boundary'].choices} "
                              f"(interpolated:RULE with RULE one of {rules} for the interpolation; or a comma list), "
                              f"got {x!r}")
-    device = wp.get_device(device)
-    if isinstance(packing, str):
-        packing = Packing.load(packing)
+    if viscosity is None:
+        viscosity = COUPLED_VISCOSITY_8 * 8.0 / float(cells_per_diameter)
     common = [f"domain.cells_per_diameter={cells_per_diameter}", f"fluid.kinematic_viscosity_m2_s={viscosity}"]
-    rows = []
+
+    def driven(overrides):
+        scene = load_scene("default", overrides=common + overrides)
+        i, _ = bench_gradient(scene, packing)
+        return scene.with_overrides({"flow.hydraulic_gradient": i}) if i != scene.flow.hydraulic_gradient else scene
+
+    out = []
     if bed != "moving":
-        empty = None
         for b, rule in boundaries:  # (boundary, interpolation rule or "")
             extra = [f"fluid.interpolation={rule}"] if rule else []
             for x in storages:
-                rows.append(_bench_frozen(load_scene("default", overrides=common + extra + [
-                    f"fluid.storage={x}", f"fluid.solid_boundary={b}"]), device, packing, steps, empty))
-                packing = packing or rows[-1]["_packing"]
-                empty = rows[-1]["empty_box_mlups"]
+                out.append(("frozen", driven(extra + [f"fluid.storage={x}", f"fluid.solid_boundary={b}"])))
     if bed != "frozen":
-        rows.append(_bench_moving(load_scene("default", overrides=common + ["particles.frozen=false"]), device,
-                                  packing, steps))
+        out.append(("moving", driven(["particles.frozen=false"])))
+    return out
+
+
+def bench_coupled(cells_per_diameter=8, steps=20, device=None, packing=None, viscosity=None, bed="both",
+                  storage="auto", solid_boundary="interpolated"):
+    """Packed bed (the default scene's 300-grain sand, n = 0.40): two rows.
+
+    frozen: fluid-only path around a frozen bed — fluid-cell updates per second (cells wholly
+    inside grains are skipped) against the same lattice as an empty periodic box;
+    moving: the fully coupled loop on the same bed — seconds per fluid step split into
+    voxelise, fluid, forces and DEM sub-steps.  The fluid viscosity is raised (``viscosity``)
+    so that the moving bed runs at the physical head without gradient scaling.
+    ``bed``: "both", "frozen" or "moving" (which rows to run).
+    ``storage``: the frozen bed's ``fluid.storage`` ("auto", "lattice", "fluid"), or several joined by
+    commas, one frozen row each on the same packing and empty box.
+    ``solid_boundary``: the frozen bed's ``fluid.solid_boundary``, ``interpolated:RULE`` for one
+    ``fluid.interpolation`` (or a comma list: a row for each storage and boundary).
+    The scenes, their viscosity and drive are :func:`coupled_scenes`'; each row names its gradient.
+    """
+    from ..packing import Packing
+
+    if isinstance(packing, str):
+        packing = Packing.load(packing)
+    scenes = coupled_scenes(cells_per_diameter, packing, viscosity, bed, storage, solid_boundary)
+    device = wp.get_device(device)
+    rows = []
+    empty = None
+    for what, scene in scenes:
+        if what == "frozen":
+            rows.append(_bench_frozen(scene, device, packing, steps, empty))
+            packing = packing or rows[-1]["_packing"]
+            empty = rows[-1]["empty_box_mlups"]
+        else:
+            rows.append(_bench_moving(scene, device, packing, steps))
+        rows[-1].update(hydraulic_gradient=scene.flow.hydraulic_gradient,
+                        kinematic_viscosity_m2_s=scene.fluid.kinematic_viscosity_m2_s)
     for r in rows:
         r.pop("_packing", None)
     return rows
@@ -421,26 +476,40 @@ def lattice_bed(grains, d_touch=1.0e-3, seed=0):
                    parameters={"generator": "bcc lattice (benchmark)", "grains": int(grains)})
 
 
+def fluidization_scene(grains=50_000, cells_per_diameter=8):
+    """``bench fluidization``'s scene and bed, resolved and checked without allocating: the fluidisation
+    scene over a :func:`lattice_bed` of ``grains`` spheres at i = 0.5 (raised by :func:`bench_gradient`
+    where the lattice would not resolve it)."""
+    from ..scene import load_scene
+
+    packing = lattice_bed(int(grains))
+    ov = [f"domain.cells_per_diameter={cells_per_diameter}", "flow.gradient_steps=[0.5]", "run.output_frames=0",
+          "domain.buffer_cells=8"]
+    scene = load_scene("fluidization", overrides=ov)
+    i, _ = bench_gradient(scene, packing)
+    if i != 0.5:
+        scene = scene.with_overrides({"flow.gradient_steps": [i]})
+    return scene, packing
+
+
 def bench_fluidization(grains=50_000, cells_per_diameter=8, steps=20, device=None):
     """The fluidisation scene at size: upward flow through a ``grains``-sphere bed of free grains
     (BCC lattice bed, n ≈ 0.5), i = 0.5.  Seconds per coupled step (graphs on CUDA, no
     synchronisation inside), and the split voxelise / fluid / forces / DEM sub-steps from a
     synchronised run, with the fluid stage's MLUPS and the DEM's particle-steps per second."""
-    from ..scene import load_scene
     from ..simulation import Simulation
 
     device = wp.get_device(device)
-    packing = lattice_bed(int(grains))
-    ov = [f"domain.cells_per_diameter={cells_per_diameter}", "flow.gradient_steps=[0.5]", "run.output_frames=0",
-          "domain.buffer_cells=8"]
+    scene, packing = fluidization_scene(grains, cells_per_diameter)
     t_build = time.perf_counter()
-    sim = Simulation(load_scene("fluidization", overrides=ov), device=device, packing=packing)
+    sim = Simulation(scene, device=device, packing=packing)
     t_build = time.perf_counter() - t_build
     t, replays, stages = _timed_steps(sim, steps)
     cells = sim.fluid_model.cell_count
     row = {"benchmark": "coupled_fluidization", "device": device.alias, "device_name": device.name,
            "lattice": list(sim.shape), "cells": cells, "grains": len(packing.radii),
-           "porosity": packing.porosity, "dem_substeps": sim.dem_substeps, "seconds_per_step": t,
+           "porosity": packing.porosity, "hydraulic_gradient": scene.flow.gradient_steps[0],
+           "dem_substeps": sim.dem_substeps, "seconds_per_step": t,
            "graph_replays": replays, "lattice_mlups": cells / t / 1e6, "setup_s": t_build,
            "psm_cells": sim.psm.entries_used(), "psm_capacity": sim.psm.capacity,
            **kernel_resources(sim.fluid_solver)}
