@@ -102,7 +102,7 @@ def test_json_conversions(tmp_path):
 def test_run_folder_marker_and_finish(tmp_path):
     run = RunFolder(tmp_path / "run1")
     assert (run.path / INCOMPLETE_MARKER).exists() and RunFolder.is_incomplete(run.path)
-    run.write_json("results.json", {"k": 0.004})
+    run.write_json("results.json", {"scene": "s", "kind": "permeability", "k_m_s": 0.004})
     run.finish()
     assert not RunFolder.is_incomplete(run.path)
     assert only(run.path) == ["results.json"]

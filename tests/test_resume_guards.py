@@ -6,7 +6,7 @@ import math
 import pytest
 
 from warp_lbmdem.errors import SceneError
-from warp_lbmdem.output import INCOMPLETE_MARKER, RunFolder
+from warp_lbmdem.output import INCOMPLETE_MARKER, RunFolder, latest_checkpoint
 from warp_lbmdem.run import run_scene
 from warp_lbmdem.scene import load_scene
 
@@ -72,8 +72,7 @@ def test_resume_at_converged_checkpoint_reproduces_result(tmp_path):
 def test_overwrite_removes_previous_checkpoints(tmp_path):
     sc = _scene("run.max_steps=200", "run.min_steps=200", "run.checkpoint_interval=100")
     _, folder = run_scene(sc, tmp_path / "run", progress=False)
-    assert RunFolder(folder, resume=True).latest_checkpoint() is not None
-    (folder / INCOMPLETE_MARKER).unlink()
+    assert latest_checkpoint(folder / "checkpoints") is not None
     rf = RunFolder(folder, overwrite=True)
     assert rf.latest_checkpoint() is None
     assert not (folder / "checkpoints").exists()

@@ -211,7 +211,8 @@ def main(argv=None):
         print(f"lbmdem: error: {e}", file=sys.stderr)
         return EXIT_INPUT
     if comm is None:
-        return _main(args)
+        with _sigterm_as_interrupt():
+            return _main(args)
     # several MPI ranks: an error is printed once (rank 0 at once, another rank after a pause in which rank 0's
     # abort, if it has the same error, ends it) and every rank stops with its exit code (MPI_Abort: a rank
     # waiting in a collective would wait forever)
@@ -233,6 +234,38 @@ def main(argv=None):
             time.sleep(5.0)
         comm.Abort(code)
     return code
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the process is: it ends as an interrupt does (exit 1, the run folder marked
+    ``.incomplete``, its lock released, a message saying what ``--resume`` will do)."""
+
+
+class _sigterm_as_interrupt:
+    """Within: SIGTERM raises :class:`Terminated` (once; a second SIGTERM while it unwinds is ignored)."""
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        self.previous = None
+        if threading.current_thread() is threading.main_thread():
+            fired = []
+
+            def handler(signum, frame):
+                if not fired:
+                    fired.append(signum)
+                    raise Terminated()
+
+            self.previous = signal.signal(signal.SIGTERM, handler)
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self.previous is not None:
+            signal.signal(signal.SIGTERM, self.previous)
+        return False
 
 
 class _RankErr:
@@ -278,11 +311,13 @@ def _main(args, quiet=False):
             raise
         print(f"lbmdem: error: {e}", file=err)
         return EXIT_OTHER
-    except KeyboardInterrupt:
-        # on its own line (a progress bar may hold the current one)
-        print("\nlbmdem: interrupted; `lbmdem run ... --resume` with the same --out continues from the last "
-              "checkpoint (run.checkpoint_interval)" if args.command == "run" else "\nlbmdem: interrupted",
-              file=err)
+    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (Terminated)
+        # on its own line (a progress bar may hold the current one); a run says what --resume will do
+        what = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
+        note = getattr(e, "resume_note", None)
+        if note is None and args.command == "run":
+            note = "no run had started: nothing was written"
+        print(f"\nlbmdem: {what}" + (f"; {note}" if note else ""), file=err)
         return EXIT_OTHER
     except OSError as e:  # the disk or the folder failed under a run (full, turned read-only, removed)
         if args.debug:

@@ -19,6 +19,7 @@ A resumed ladder keeps the levels that finished (their results.json) and resumes
 running from its checkpoint.
 """
 
+import contextlib
 import json
 import math
 import time
@@ -29,7 +30,7 @@ import numpy as np
 from .convergence import convergence_study
 from .errors import SceneError
 from .distributed import is_lead, lead_value
-from .output import RunFolder
+from .output import PROLONG_FIELDS, RunFolder, atomic_save_npz, latest_checkpoint
 from .units import G
 
 __all__ = ["run_ladder", "EXPECTED_ORDER"]
@@ -74,34 +75,153 @@ def level_folder(out_dir, n, scene=None):
     return Path(out_dir) / "levels" / f"{prefix}_{int(n):02d}"
 
 
-def run_ladder(scene, out_dir, device=None, resume=False, overwrite=False, progress=True, log=None):
+def check_levels_memory(level_scenes, packing, device, levels, unit):
+    """Plan each level's memory as its run will (``Simulation._plan_memory``: the packing given, or a
+    generated one's box estimated) and refuse the first that does not fit (SceneError naming the
+    level), before any level runs.  An image's lattices grow with the level: its finest is planned."""
+    from .distributed import world
+    from .memory_plan import plan_memory
+
+    comm = world()
+    ranks = comm.Get_size() if comm is not None else 1
+    pairs = list(zip(levels, level_scenes))
+    if pairs and pairs[0][1].kind == "image":
+        pairs = pairs[-1:]
+    for n, sc in pairs:
+        plan = plan_memory(sc, packing=packing, device=device, ranks=ranks, levels=[sc.domain.cells_per_diameter])
+        try:
+            plan.check()
+        except SceneError as e:
+            raise SceneError(f"run.resolutions = {list(levels)}: the level at {n} {unit} cannot run here, so no level "
+                             f"is run: {e}") from e
+
+
+def save_level_fields(sub, fields):
+    """A level's flow (``Simulation.steady_fields``) into its folder, for the next level to start from on
+    a resume (float64, as the uninterrupted ladder hands it on)."""
+    arrays = {k: np.asarray(v) for k, v in fields.items()}
+    atomic_save_npz(Path(sub) / PROLONG_FIELDS, **arrays)
+
+
+def load_level_fields(sub):
+    """The flow :func:`save_level_fields` kept in a level's folder, or None (not kept, or unreadable)."""
+    path = Path(sub) / PROLONG_FIELDS
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+        return {"drho_per_drive": d["drho_per_drive"], "u_per_drive_m_s": d["u_per_drive_m_s"], "fluid": d["fluid"],
+                "origin": d["origin"], "dx": float(d["dx"]), "periodic": tuple(bool(b) for b in d["periodic"])}
+    except (OSError, ValueError, KeyError, EOFError):
+        return None
+
+
+def drop_level_fields(subs):
+    for sub in subs:
+        with contextlib.suppress(FileNotFoundError):
+            (Path(sub) / PROLONG_FIELDS).unlink()
+
+
+def _finished(sub):
+    return (Path(sub) / "results.json").exists() and not RunFolder.is_incomplete(sub)
+
+
+def _joined(items):
+    items = [str(x) for x in items]
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
+def ladder_resume_phrase(scene, out_dir):
+    """What ``--resume`` does with an interrupted ladder's folder, from the state its levels are in: the
+    finished levels kept, the level that was running continued from its newest checkpoint or (none
+    written) run from the coarser level's kept flow, as the uninterrupted ladder does."""
+    from .run import checkpoint_step
+
+    levels = list(scene.run.resolutions)
+    unit = level_key(scene)[2]
+    subs = [level_folder(out_dir, n, scene) for n in levels]
+    done = [n for n, sub in zip(levels, subs) if _finished(sub)]
+    todo = [i for i, sub in enumerate(subs) if not _finished(sub)]
+    kept = f"keeps the finished level{'s' if len(done) > 1 else ''} {_joined(done)} {unit} and " if done else ""
+    if not todo:
+        return f"{kept}writes the ladder's result (no level runs again)"
+    i = todo[0]
+    n = levels[i]
+    step = checkpoint_step(latest_checkpoint(subs[i] / "checkpoints"))
+    ci = scene.run.checkpoint_interval
+    if step is not None:
+        how = f"continues the {n} {unit} level from its newest checkpoint, step {step}"
+    else:
+        why = ("run.checkpoint_interval = 0 writes none" if ci <= 0 else
+               f"the first is written at step {ci}, run.checkpoint_interval")
+        if i == 0:
+            start = "from rest"
+        elif load_level_fields(subs[i - 1]) is not None:
+            start = f"from the {levels[i - 1]} {unit} level's flow, as the uninterrupted ladder does"
+        else:
+            start = "from rest (the coarser level's flow was not kept)"
+        how = f"runs the {n} {unit} level again from step 0, {start} (it had written no checkpoint: {why})"
+    rest = levels[i + 1:]
+    return kept + how + (f", then {_joined(rest)} {unit}" if rest else "")
+
+
+def run_ladder(scene, out_dir, device=None, resume=False, overwrite=False, progress=True, log=None, on_start=None,
+               lock=True):
     """Run ``scene`` at each of ``scene.run.resolutions``; returns (Results of the finest level with
-    the ladder in ``extra``, the run folder)."""
+    the ladder in ``extra``, the run folder).
+
+    Every level's memory plan is checked before the first level runs, and the run folder is first
+    written (an earlier run removed, with ``overwrite``) only once the first level to run has built
+    its lattice: a refused input leaves an earlier run as it was.  Each level but the finest keeps
+    its flow (:data:`~warp_lbmdem.output.PROLONG_FIELDS`) until the next level has finished, so a
+    resume starts a level that had written no checkpoint from the coarser level's flow, as the
+    uninterrupted ladder did.  ``on_start`` and ``lock`` as :func:`warp_lbmdem.run.run_scene`'s."""
     from .packing import Packing
-    from .run import check_finished_run, run_scene
+    from .run import check_finished_run, interrupt_note, run_scene
     from .simulation import scene_packing
 
     log = log or (lambda msg: None)
     check_ladder(scene)
     levels = list(scene.run.resolutions)
     key, row_key, unit = level_key(scene)
-    folder = RunFolder(out_dir, resume=resume and is_lead(), overwrite=overwrite)  # (other ranks: scratch)
+    lead = is_lead()
+    folder = RunFolder(out_dir, resume=resume and lead, overwrite=overwrite, start=False, lock=lock and lead,
+                       log=log)  # (other ranks: scratch)
+    if lead:  # interrupted: the exception says what --resume will do
+        folder.on_interrupt = lambda e: interrupt_note(e, folder, ladder_resume_phrase(scene, out_dir))
     with folder:
         t0 = time.perf_counter()
+        level_scenes = [scene.with_overrides({key: int(n), "run.resolutions": None}) for n in levels]
         packing = None
+        pk_file = folder.path / "packing.npz"
         if scene.kind == "permeability":  # one packing for every level (a sphere array has none)
-            pk_file = folder.file("packing.npz")
             # (several MPI ranks: rank 0's folder decides; lead_value is the value itself on one rank)
             packing = lead_value(Packing.load(pk_file) if (resume and pk_file.exists()) else None)
-            if packing is None:
-                packing = scene_packing(scene, device=device, log=log)
+        # every level's plan before anything runs: a generated packing's box estimated first (refused before
+        # its deposition), then planned on the packing made
+        check_levels_memory(level_scenes, packing, device, levels, unit)
+        if scene.kind == "permeability" and packing is None:
+            packing = scene_packing(scene, device=device, log=log)
+            check_levels_memory(level_scenes, packing, device, levels, unit)
+        started = []
+
+        def begin():  # the first write: once the first level to run has passed its checks
+            if started:
+                return
+            if on_start is not None:
+                on_start()
+            folder.start()
+            if packing is not None and not pk_file.exists():
                 packing.save(pk_file)
+            started.append(True)
+
         rows = []
         fields = None
         last = None
         for i, n in enumerate(levels):
             sub = level_folder(out_dir, n, scene)
-            level_scene = scene.with_overrides({key: int(n), "run.resolutions": None})
+            level_scene = level_scenes[i]
             done = sub / "results.json"
             res = lead_value(json.loads(done.read_text()) if resume and done.exists() and
                              not RunFolder.is_incomplete(sub) else None)
@@ -109,20 +229,30 @@ def run_ladder(scene, out_dir, device=None, resume=False, overwrite=False, progr
                 check_finished_run(sub, level_scene, res.get("scene_resolved"))
                 rows.append(_row(n, res, reused=True, key=row_key))
                 log(f"level {i + 1}/{len(levels)} ({n} {unit}): kept from the earlier run, k = {res['k_m_s']:.4g} m/s")
-                fields = None  # the next level resumes or starts from rest
+                # the next level (if it wrote no checkpoint) starts from this level's flow, as it did uninterrupted
+                fields = lead_value(load_level_fields(sub) if i + 1 < len(levels) else None)
+                if fields is None and i + 1 < len(levels):
+                    log(f"  its flow ({PROLONG_FIELDS}) was not kept: the next level starts from its checkpoint, "
+                        f"or from rest")
                 continue
             log(f"level {i + 1}/{len(levels)}: {n} {'cells per voxel' if scene.kind == 'image' else 'cells per d50'}")
             keep = {}
 
-            def grab(sim):
+            def grab(sim, sub=sub, i=i):
                 keep["fields"] = sim.steady_fields()
                 keep["shape"] = list(sim.shape)
                 keep["started_from_coarser"] = bool(sim.initial_fields_used)
+                if i + 1 < len(levels) and lead:  # (before the level's results.json: a resume always finds it)
+                    save_level_fields(sub, keep["fields"])
 
-            results, _ = run_scene(level_scene, sub, device=device, resume=lead_value(resume and sub.exists()),
+            results, _ = run_scene(level_scene, sub, device=device,
+                                   resume=lead_value(resume and RunFolder.is_incomplete(sub)),
                                    overwrite=overwrite, progress=progress, log=log, packing=packing,
                                    initial_fields=fields, on_finish=grab,
-                                   desc=f"level {i + 1}/{len(levels)} ({n} {unit})", ladder_level=True)
+                                   desc=f"level {i + 1}/{len(levels)} ({n} {unit})", ladder_level=True,
+                                   on_start=begin, lock=False)
+            if lead:  # the coarser levels' flow is no longer needed: this level has finished
+                drop_level_fields([level_folder(out_dir, m, scene) for m in levels[:i]])
             fields = keep["fields"]
             row = _row(n, results.as_dict(), key=row_key)
             row["lattice_shape"] = keep["shape"]
@@ -130,6 +260,9 @@ def run_ladder(scene, out_dir, device=None, resume=False, overwrite=False, progr
             rows.append(row)
             last = results
             log(f"  k = {results.k_m_s:.5g} m/s after {results.steps} steps ({results.wall_time_s:.1f} s)")
+        begin()  # (every level kept: the folder starts here)
+        if lead:
+            drop_level_fields([level_folder(out_dir, m, scene) for m in levels])
         if last is None:  # every level was kept: read the finest again
             last = _results_from_folder(level_folder(out_dir, levels[-1], scene))
         study = convergence_study([level_n(r) for r in rows], [r["k_m_s"] for r in rows],
@@ -302,21 +435,46 @@ def single_level_line(results):
 
 
 # ---------------------------------------------------------------------------- several samples
-def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, progress=True, log=None):
+def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, progress=True, log=None, lock=True):
     """``particles.seeds``: one packing per seed, each run (a ladder with run.resolutions) into
     ``samples/seed_S/``; the run folder's results.json reports the mean k over the samples, their
-    scatter and the discretisation band.  Returns (Results, folder) as run_scene does."""
-    from .run import check_finished_run, run_scene
+    scatter and the discretisation band.  Returns (Results, folder) as run_scene does.  The memory
+    plan (every level of a sample's ladder, the packings' boxes estimated) is checked before the first
+    sample runs; the folder is first written once the first sample to run has passed its checks."""
+    from .run import check_finished_run, interrupt_note, run_scene
     from .scene import scene_to_dict, scene_to_toml
 
     log = log or (lambda msg: None)
     seeds = list(scene.particles.seeds)
-    folder = RunFolder(out_dir, resume=resume and is_lead(), overwrite=overwrite)  # (other ranks: scratch)
+    lead = is_lead()
+    folder = RunFolder(out_dir, resume=resume and lead, overwrite=overwrite, start=False, lock=lock and lead,
+                       log=log)  # (other ranks: scratch)
+    state = {"i": 0}
+    if lead:  # interrupted: the exception says what --resume will do
+        folder.on_interrupt = lambda e: interrupt_note(e, folder, _samples_phrase(seeds, out_dir, state["i"], e))
     with folder:
         t0 = time.perf_counter()
+        first = scene.with_overrides({"particles.seed": int(seeds[0]), "particles.seeds": None})
+        if first.run.resolutions is not None:
+            check_ladder(first)
+            key, _, unit = level_key(first)
+            lv = list(first.run.resolutions)
+            check_levels_memory([first.with_overrides({key: int(n), "run.resolutions": None}) for n in lv], None, device,
+                                lv, unit)
+        else:
+            n = first.domain.cells_per_diameter
+            check_levels_memory([first], None, device, [n], level_key(first)[2])
+        started = []
+
+        def begin():  # the first write: once the first sample to run has passed its checks
+            if not started:
+                folder.start()
+                started.append(True)
+
         per = []
         last = None
         for i, seed in enumerate(seeds):
+            state["i"] = i
             sub = Path(out_dir) / "samples" / f"seed_{int(seed)}"
             # (the first seed's calibration, particles.deposition_s, is tried first for every seed)
             sc = scene.with_overrides({"particles.seed": int(seed), "particles.seeds": None})
@@ -328,17 +486,19 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
                 per.append({"seed": int(seed), "k_m_s": float(d["k_m_s"]), "porosity": float(d["porosity"]),
                             "k_band_m_s": d.get("k_band_m_s"), "kept_from_earlier_run": True})
                 continue
+            again = lead_value(resume and RunFolder.is_incomplete(sub))
             if sc.run.resolutions is not None:
-                res, _ = run_ladder(sc, sub, device=device, resume=lead_value(resume and sub.exists()), overwrite=overwrite,
-                                    progress=progress, log=log)
+                res, _ = run_ladder(sc, sub, device=device, resume=again, overwrite=overwrite, progress=progress, log=log,
+                                    on_start=begin, lock=False)
                 band = res.extra["ladder"]["k_band_m_s"]
             else:
-                res, _ = run_scene(sc, sub, device=device, resume=lead_value(resume and sub.exists()), overwrite=overwrite,
-                                   progress=progress, log=log)
+                res, _ = run_scene(sc, sub, device=device, resume=again, overwrite=overwrite, progress=progress, log=log,
+                                   on_start=begin, lock=False)
                 band = None
             per.append({"seed": int(seed), "k_m_s": float(res.k_m_s), "porosity": float(res.porosity),
                         "k_band_m_s": band, "kept_from_earlier_run": False})
             last = res
+        begin()  # (every sample kept: the folder starts here)
         summary = samples_summary(per)
         if last is None:
             last = _results_from_folder(Path(out_dir) / "samples" / f"seed_{seeds[-1]}")
@@ -357,6 +517,22 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
         folder.write_json("results.json", payload)
         folder.finish()
     return results, Path(out_dir)
+
+
+def _samples_phrase(seeds, out_dir, i, exc):
+    """What ``--resume`` does with an interrupted sample set: keep the finished samples, continue the
+    one that was running (as its own ladder or run would: ``exc.resume_phrase`` of that sample)."""
+    subs = [Path(out_dir) / "samples" / f"seed_{int(s)}" for s in seeds]
+    done = [s for s, sub in zip(seeds, subs) if _finished(sub)]
+    kept = f"keeps the finished sample{'s' if len(done) > 1 else ''} of seed {_joined(done)} and " if done else ""
+    todo = [j for j, sub in enumerate(subs) if not _finished(sub)]
+    if not todo:
+        return f"{kept}writes the samples' result (no sample runs again)"
+    j = todo[0]
+    inner = getattr(exc, "resume_phrase", None) if getattr(exc, "run_folder", None) == subs[j] else None
+    how = f"for seed {seeds[j]} {inner}" if inner and subs[j].is_dir() else f"runs seed {seeds[j]} from its start"
+    rest = seeds[j + 1:]
+    return kept + how + (f", then seed {_joined(rest)}" if rest else "")
 
 
 def samples_summary(per):

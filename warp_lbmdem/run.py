@@ -8,6 +8,7 @@ checkpoint of an interrupted run.
 import hashlib
 import json
 import math
+import re
 import time
 from pathlib import Path
 
@@ -17,7 +18,7 @@ import warp as wp
 from .dem import ContactState, ParticleState
 from .errors import LbmDemError, SceneError
 from .kernels.lattice import Q
-from .output import (INCOMPLETE_MARKER, RunFolder, UsdSceneWriter, load_checkpoint, plot_convergence, plot_velocity_slice,
+from .output import (RunFolder, UsdSceneWriter, load_checkpoint, plot_convergence, plot_velocity_slice,
                      save_checkpoint, to_jsonable)
 from .scene import load_scene, scene_to_dict, scene_to_toml
 from .simulation import Simulation
@@ -295,6 +296,40 @@ def _rank_checkpoint(comm, shared, loaded, log):
     return mine
 
 
+def checkpoint_step(path):
+    """The step of a checkpoint file ``step_NNNNNNNNN.npz`` (None for another name)."""
+    m = re.fullmatch(r"step_(\d+)\.npz", Path(path).name) if path is not None else None
+    return int(m.group(1)) if m else None
+
+
+def _single_phrase(folder, ci):
+    """What ``--resume`` does with an interrupted single run's folder: continue from its newest
+    checkpoint, or (none written) run again from step 0, and why there is none."""
+    step = checkpoint_step(folder.latest_checkpoint())
+    if step is not None:
+        return f"continues it from its newest checkpoint, step {step}"
+    why = ("run.checkpoint_interval = 0 writes none" if ci <= 0 else
+           f"the first is written at step {ci}, run.checkpoint_interval")
+    return f"runs it again from step 0: no checkpoint had been written ({why})"
+
+
+def interrupt_note(exc, folder, phrase):
+    """Attach to an interrupt ``exc`` (KeyboardInterrupt) what ``--resume`` will do with the RunFolder
+    ``folder`` it left: ``exc.resume_phrase`` (``phrase``: what a resume does, for a ladder or sample
+    set above it to build on), ``exc.run_folder`` and ``exc.resume_note``, the sentence the command
+    line prints."""
+    exc.resume_phrase = phrase
+    exc.run_folder = folder.path
+    if not folder.path.exists():
+        exc.resume_note = "nothing had been written (no run folder is left): run it again, without --resume"
+    elif not folder.started:
+        exc.resume_note = (f"the run had not started: run folder '{folder.path}' is as it was (nothing removed or "
+                           f"written)")
+    else:
+        exc.resume_note = (f"`lbmdem run ... --resume --out {folder.path}` (the same scene and --set options) "
+                           f"{phrase}")
+
+
 def _finished_state(sim):
     """(done, converged, change): whether ``sim.run`` would stop at the current state without a step
     (run.max_steps reached, or the convergence test of Simulation.run passing), from the restored
@@ -330,7 +365,7 @@ def _grain_circles(sim, j):
 
 
 def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progress=True, log=None, packing=None,
-              initial_fields=None, on_finish=None, desc=None, ladder_level=False):
+              initial_fields=None, on_finish=None, desc=None, ladder_level=False, on_start=None, lock=True):
     """Run a scene and write its run folder.  Returns (Results, Path of the folder).
 
     initial_fields : another resolution's steady flow (``Simulation.steady_fields``) to start from
@@ -339,6 +374,10 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
     desc : the progress bar's label (a ladder names its level).
     ladder_level : one level of a ladder: its convergence.png leaves out the single level's estimated
         error (the ladder measures it).
+    on_start : callable() once every input has passed, just before the run folder is first written (a
+        ladder or sample set starts its own folder then).
+    lock : hold the run folder's lock file while running (a second run on the folder is refused; a
+        ladder's levels and a sample set's samples run under the lock of the folder above them).
 
     resume : continue from the folder's latest checkpoint.
       * A finished run (results.json and no ``.incomplete`` marker) is refused with a SceneError
@@ -359,8 +398,13 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
         one, which is logged, and set aside as ``<name>.corrupt`` once the run has resumed; when
         none can be read the resume is refused (SceneError naming the files; ``--overwrite``
         starts again).
-    overwrite : the earlier run's checkpoints, result, packing and sub-runs are removed first
-        (:data:`~warp_lbmdem.output.OVERWRITE_REMOVES`).
+    overwrite : the earlier run's files (:data:`~warp_lbmdem.output.OVERWRITE_REMOVES`: its checkpoints,
+        result, packing, pictures and sub-runs) are removed once the scene, packing, image and memory plan
+        have passed, so a refused input leaves the earlier run as it was; a folder that holds other files
+        is refused (SceneError) and nothing is removed.
+
+    Interrupted (KeyboardInterrupt, or SIGTERM on the command line): the exception carries
+    ``resume_note``, a sentence saying what ``--resume`` will do with the folder (:func:`interrupt_note`).
 
     run.checkpoint_interval is rounded up to a multiple of run.check_interval (checkpoints are
     written at checks); the interval used is logged and recorded as
@@ -374,9 +418,6 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
     lead = rank == 0
     if comm is not None:
         resume = bool(comm.bcast(resume, root=0))
-    if resume and (out_path / "results.json").exists() and not RunFolder.is_incomplete(out_path) and lead:
-        raise SceneError(f"run folder '{out_path}' holds a complete run (results.json, no {INCOMPLETE_MARKER} "
-                         f"marker): nothing to resume; use --overwrite to run it again, or another --out folder")
     rp = scene.run
     ci = rp.checkpoint_interval
     if ci > 0 and ci % rp.check_interval:
@@ -384,11 +425,15 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
         log(f"run.checkpoint_interval = {rp.checkpoint_interval} is not a multiple of run.check_interval = "
             f"{rp.check_interval} (checkpoints are written at checks): using {ci}")
     # (the other ranks' out_dir is a scratch folder of their own: warp_lbmdem.distributed.rank_out_dir)
-    folder = RunFolder(out_dir, resume=resume and lead, overwrite=overwrite)
+    # (a finished run, an empty or foreign folder refused for resume; a folder of other files for overwrite;
+    # nothing removed or written until folder.start(), below, once the scene has been built)
+    folder = RunFolder(out_dir, resume=resume and lead, overwrite=overwrite, start=False, lock=lock and lead, log=log)
+    if lead:  # interrupted (Ctrl-C, or SIGTERM on the command line): the exception says what --resume will do
+        folder.on_interrupt = lambda e: interrupt_note(e, folder, _single_phrase(folder, ci))
     shared = Path(comm.bcast(str(folder.path), root=0)) if comm is not None else folder.path
     with folder:
         t0 = time.perf_counter()
-        packing_file = folder.file("packing.npz")
+        packing_file = folder.path / "packing.npz"
         loaded, bad, ref_hash, against = None, [], None, None
         if resume and lead:
             # before anything is built or written: the checkpoint to continue (the newest that reads
@@ -420,6 +465,11 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
         pk_hash = packing_fingerprint(sim.packing)
         if resume and ref_hash is not None and pk_hash is not None and pk_hash != ref_hash:  # (a packing made anew)
             _check_packing(ref_hash, sim.packing, "the scene's packing, made anew", against, out_path, scene)
+        # every input has passed (scene, packing, image, memory plan, the resume's fingerprint): the first write
+        # (an overwrite removes the earlier run's files only now; a ladder's or sample set's folder starts first)
+        if on_start is not None:
+            on_start()
+        folder.start()
         if sim.packing is not None and not packing_file.exists() and lead:
             sim.packing.save(packing_file)
         folder.write_text("scene.toml", scene_to_toml(scene))
