@@ -309,10 +309,10 @@ def foreign_entries(path) -> list[str]:
     program, a link.  [] for a folder that holds only a run's files."""
     out: list[str] = []
     _foreign_in(Path(path), _in_run_folder, "", out)
-    return out
+    return sorted(out, key=lambda e: (e.rstrip("/").count("/"), e))  # the top level's first
 
 
-def _names(entries, n=4) -> str:
+def _names(entries, n=6) -> str:
     shown = ", ".join(entries[:n])
     return shown + (f" and {len(entries) - n} more" if len(entries) > n else "")
 
