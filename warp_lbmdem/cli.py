@@ -316,7 +316,8 @@ def _main(args, quiet=False):
         what = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
         note = getattr(e, "resume_note", None)
         if note is None and args.command == "run":
-            note = "no run had started: nothing was written"
+            note = ("`lbmdem run ... --resume` with the same --out continues a run that had started (from its newest "
+                    "checkpoint, or from step 0 where none was written)")
         print(f"\nlbmdem: {what}" + (f"; {note}" if note else ""), file=err)
         return EXIT_OTHER
     except OSError as e:  # the disk or the folder failed under a run (full, turned read-only, removed)
