@@ -101,7 +101,8 @@ def test_overwrite_of_an_image_ladder_with_a_closed_image_keeps_it(tmp_path, cap
     closed = np.zeros((8, 6, 6), dtype=np.uint8)
     closed[4] = 1  # a solid layer across the flow: no pore path
     np.save(tmp_path / "closed.npy", closed)
-    body = ('[scene]\nkind = "image"\n[image]\nfile = "{}"\nvoxel_size_m = 1e-5\n[flow]\nhydraulic_gradient = 1.0\n[domain]\nbuffer_cells = 1\n'
+    body = ('[scene]\nkind = "image"\n[image]\nfile = "{}"\nvoxel_size_m = 1e-5\n[flow]\nhydraulic_gradient = 1.0\n'
+            '[domain]\nbuffer_cells = 1\n'
             '[run]\nmax_steps = 200\nmin_steps = 200\ncheck_interval = 100\noutput_frames = 0\nresolutions = [1, 2]\n')
     (tmp_path / "rod.toml").write_text(body.format("rod.npy"))
     (tmp_path / "closed.toml").write_text(body.format("closed.npy"))
@@ -354,7 +355,8 @@ def test_sigterm_ends_with_a_message_and_exit_1(tmp_path):
 # ----------------------------------------------------------------------------- 3: one run per folder
 
 
-HOLD = ("import sys, time\nfrom warp_lbmdem.output import RunFolder\nf = RunFolder(sys.argv[1], resume=True, lock=True)\n"
+HOLD = ("import sys, time\nfrom warp_lbmdem.output import RunFolder\n"
+        "f = RunFolder(sys.argv[1], resume=True, lock=True)\n"
         "print('held', flush=True)\ntime.sleep(120)\n")
 
 

@@ -16,7 +16,9 @@ level's, with the ladder added:
   flag and its warnings (:func:`warp_lbmdem.convergence.convergence_study`).
 
 A resumed ladder keeps the levels that finished (their results.json) and resumes the one that was
-running from its checkpoint.
+running from its checkpoint, or, where it had written none, runs it again from the coarser level's
+flow (kept in that level's folder until the next level has finished): the k of the uninterrupted
+ladder.  Every level's memory plan is checked before the first level runs.
 """
 
 import contextlib
