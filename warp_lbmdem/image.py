@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import SceneError
+from .files import check_npy_file, check_regular_file, npz_members
 
 __all__ = ["ImageSample", "load_image", "oriented_shape", "planned_orientation", "image_from_array", "lattice_axes", "flood_fill", "percolating_pores",
            "read_image_array", "image_file_shape", "tifffile_available"]
@@ -84,28 +85,26 @@ def read_image_array(path, fmt="auto", shape=None, dtype="uint8", byte_order="li
     fmt = resolve_format(p, fmt)
     if fmt == "tiff" and p.is_dir():
         return _read_tiff(p, path, shape_only=False)
-    if not p.is_file():
+    if not p.exists():
         raise SceneError(f"image.file: cannot read image file '{path}': no such file")
+    check_regular_file(p, "image file")  # (a FIFO or a device: refused before it is opened)
     try:
         if fmt == "npy":
+            if not _is_npz(p):
+                check_npy_file(p, f"image.file '{path}'")  # the header's claim against the bytes, before allocating
             arr = np.load(p, mmap_mode="r" if mmap else None, allow_pickle=False)
             if not isinstance(arr, np.ndarray):
                 arr.close()
                 raise SceneError(f"image.file '{path}' is not a .npy array (an .npz archive?): set image.format")
             return arr
         if fmt == "npz":
-            z = np.load(p, allow_pickle=False)
-            if isinstance(z, np.ndarray):
-                raise SceneError(f"image.file '{path}' is a .npy array, not an .npz archive: set image.format")
-            with z:
-                keys = list(z.files)
-                if npz_key is None:
-                    if len(keys) != 1:
-                        raise SceneError(f"image.file '{path}' holds the arrays {keys}: name the image's one with "
-                                         f"image.npz_key")
-                    npz_key = keys[0]
-                if npz_key not in keys:
-                    raise SceneError(f"image.npz_key = {npz_key!r} is not in image.file '{path}' (arrays: {keys})")
+            if not _is_npz(p):
+                raise SceneError(f"image.file '{path}' is not an .npz archive (no zip header; a .npy array?): set "
+                                 f"image.format")
+            npz_key = _npz_image_key(p, path, npz_key)
+            # the member's header against its inflated size, and its deflate ratio, before it is inflated
+            npz_members(p, f"image.file '{path}'", names={npz_key})
+            with np.load(p, allow_pickle=False) as z:
                 return z[npz_key]
         if fmt == "raw":
             dt = raw_dtype(dtype, byte_order)
@@ -128,6 +127,57 @@ def read_image_array(path, fmt="auto", shape=None, dtype="uint8", byte_order="li
     raise SceneError(f"image.format must be one of 'npy', 'npz', 'raw', 'tiff', got {fmt!r}")
 
 
+def _is_npz(p) -> bool:
+    with open(p, "rb") as f:
+        return f.read(4) == b"PK\x03\x04"
+
+
+def _npz_image_key(p, path, npz_key):
+    """The image's member of an .npz archive: image.npz_key, else its only array."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(p) as zf:
+            keys = [n[:-4] if n.endswith(".npy") else n for n in zf.namelist()]
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+        raise SceneError(f"image.file '{path}' is not a readable .npz archive ({type(e).__name__}: {e})") from None
+    if npz_key is None:
+        if len(keys) != 1:
+            raise SceneError(f"image.file '{path}' holds the arrays {keys}: name the image's one with image.npz_key")
+        return keys[0]
+    if npz_key not in keys:
+        raise SceneError(f"image.npz_key = {npz_key!r} is not in image.file '{path}' (arrays: {keys})")
+    return npz_key
+
+
+def image_file_header(params):
+    """(shape, dtype) of the array an image file holds, in the file's axis order, read from its header
+    only (npy, npz: the member's header; raw: image.shape and image.dtype; tiff: the pages' shape, dtype
+    None); nothing is allocated."""
+    p = Path(params.file)
+    fmt = resolve_format(p, params.format)
+    if fmt == "tiff":
+        return tuple(_read_tiff(p, params.file, shape_only=True)), None
+    if not p.exists():
+        raise SceneError(f"image.file: cannot read image file '{params.file}': no such file")
+    check_regular_file(p, "image file")
+    where = f"image.file '{params.file}'"
+    if fmt == "npy":
+        if _is_npz(p):
+            raise SceneError(f"image.file '{params.file}' is not a .npy array (an .npz archive?): set image.format")
+        return check_npy_file(p, where)
+    if fmt == "npz":
+        if not _is_npz(p):
+            raise SceneError(f"image.file '{params.file}' is not an .npz archive (no zip header; a .npy array?): set "
+                             f"image.format")
+        key = _npz_image_key(p, params.file, params.npz_key)
+        return npz_members(p, where, names={key})[key]
+    if fmt == "raw":
+        return tuple(read_image_array(params.file, "raw", params.shape, params.dtype, params.byte_order,
+                                      mmap=True).shape), raw_dtype(params.dtype, params.byte_order)
+    raise SceneError(f"image.format must be one of 'npy', 'npz', 'raw', 'tiff', got {fmt!r}")
+
+
 _EXT = {".npy": "npy", ".npz": "npz", ".raw": "raw", ".bin": "raw", ".tif": "tiff", ".tiff": "tiff"}
 
 
@@ -143,6 +193,17 @@ def _read_tiff(p: Path, where, shape_only=False):
     if not tifffile_available():
         raise SceneError(f"image.file '{where}' is a TIFF image: reading it needs the tifffile package "
                          f"(pip install tifffile, or the [tiff] extra), or save it as .npy")
+    try:
+        return _read_tiff_files(p, where, shape_only)
+    except SceneError:
+        raise
+    except MemoryError:
+        raise
+    except Exception as e:  # noqa: BLE001  (tifffile.TiffFileError, OSError, ValueError, KeyError, ...)
+        raise SceneError(f"image.file '{where}': cannot read it as TIFF ({type(e).__name__}: {e})") from None
+
+
+def _read_tiff_files(p: Path, where, shape_only):
     import tifffile
 
     if p.is_dir():
@@ -151,8 +212,13 @@ def _read_tiff(p: Path, where, shape_only=False):
             raise SceneError(f"image.file '{where}' is a folder without .tif/.tiff slices")
         shapes = {}
         for f in (files if not shape_only else files[:1] + files[-1:]):
-            with tifffile.TiffFile(f) as t:
-                shapes[f] = tuple(t.series[0].shape)
+            check_regular_file(f, "TIFF slice")
+            try:
+                with tifffile.TiffFile(f) as t:
+                    shapes[f] = tuple(t.series[0].shape)
+            except Exception as e:  # noqa: BLE001  (tifffile.TiffFileError: not a TIFF file)
+                raise SceneError(f"image.file '{where}': slice '{f.name}' is not a readable TIFF image "
+                                 f"({type(e).__name__}: {e})") from None
         first = shapes[files[0]]
         for f, sh in shapes.items():
             if len(sh) != 2 or sh != first:
@@ -161,6 +227,7 @@ def _read_tiff(p: Path, where, shape_only=False):
         if shape_only:
             return (len(files),) + first
         return np.stack([np.asarray(tifffile.imread(f)) for f in files])
+    check_regular_file(p, "image file")
     with tifffile.TiffFile(p) as t:
         if shape_only:
             return tuple(t.series[0].shape)
@@ -187,16 +254,12 @@ def raw_dtype(dtype, byte_order):
 def image_file_shape(params) -> tuple[int, int, int]:
     """(nz, ny, nx) of the image a scene's [image] section names, reading as little as possible (the
     memory plan sizes the lattice from it before anything is built)."""
-    if resolve_format(params.file, params.format) == "tiff":
-        shape = _read_tiff(Path(params.file), params.file, shape_only=True)
-        if len(shape) != 3:
-            raise SceneError(f"image.file '{params.file}' holds an array of shape {shape}: a segmented 3-D image "
-                             f"is needed (a multi-page TIFF or a folder of 2-D slices)")
-    else:
-        arr = read_image_array(params.file, params.format, params.shape, params.dtype, params.byte_order,
-                               params.npz_key, mmap=True)
-        _check_3d(arr, params.file)
-        shape = arr.shape
+    shape, _ = image_file_header(params)
+    if len(shape) != 3:
+        raise SceneError(f"image.file '{params.file}' holds an array of shape {tuple(shape)}: a segmented 3-D image "
+                         f"(3 axes) is needed (a multi-page TIFF or a folder of 2-D slices)")
+    if min(shape) < 1:
+        raise SceneError(f"image.file '{params.file}' holds an empty array of shape {tuple(shape)}")
     order = params.axis_order
     return tuple(int(shape[order.index(c)]) for c in "zyx")
 
@@ -295,15 +358,51 @@ def refine_solid(solid, cells_per_voxel):
     return np.repeat(np.repeat(np.repeat(solid, n, axis=0), n, axis=1), n, axis=2)
 
 
+def _check_numeric(arr, source):
+    """The voxels must be finite numbers (or booleans): a string or object image, or one NaN or infinite
+    voxel, is refused naming the image."""
+    kind = arr.dtype.kind
+    if kind not in "biuf":
+        what = {"U": "text", "S": "bytes", "O": "Python objects", "c": "complex numbers", "V": "records",
+                "M": "dates", "m": "time spans"}.get(kind, str(arr.dtype))
+        raise SceneError(f"image '{source}' holds {what} (dtype {arr.dtype}), not numbers: a segmented image "
+                         f"holds integer labels (or booleans), a grey-level one numbers")
+    if kind == "f":
+        bad = ~np.isfinite(arr)
+        n = int(np.count_nonzero(bad))
+        if n:
+            where = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise SceneError(f"image '{source}' holds {n:,} voxel{'s' if n > 1 else ''} that {'are' if n > 1 else 'is'}"
+                             f" not a finite number (NaN or infinite; the first at index {list(where)}): every "
+                             f"voxel needs a value")
+
+
 def image_from_array(arr, voxel_size_m, solid_labels=(1,), axis_order="zyx", source="<array>") -> ImageSample:
     """A segmented ImageSample from a numpy array: voxels whose value is in ``solid_labels`` are solid
     (a bool array: True solid), axes named by ``axis_order`` ("zyx": arr[z, y, x])."""
     arr = np.asarray(arr)
     _check_3d(arr, source)
+    _check_numeric(arr, source)
+    if arr.dtype.kind == "f" and not np.array_equal(arr, np.floor(arr)):
+        lo, hi = float(np.min(arr)), float(np.max(arr))
+        raise SceneError(f"image '{source}' holds floating-point values that are not whole labels (from {lo:.6g} to "
+                         f"{hi:.6g}): image.solid_labels names whole values; a grey-level image needs image.grey = "
+                         f"true with image.grey_range = [pore, solid] (e.g. [{lo:.6g}, {hi:.6g}]), or segment it "
+                         f"into labels")
     if arr.dtype == bool:
         solid = arr if 1 in solid_labels else ~arr
     else:
         solid = np.isin(arr, np.asarray(solid_labels))
+    if not solid.any():
+        vals = np.unique(arr)
+        shown = ", ".join(f"{v:g}" if isinstance(v, float) else str(v) for v in vals[:8].tolist()) + \
+            (f", … ({vals.size} values)" if vals.size > 8 else "")
+        hint = (f"set image.solid_labels = [{vals[-1].item():g}] if the higher value is the solid (the usual 0/"
+                f"{vals[-1].item():g} segmentation)" if vals.size == 2 else
+                "an image without solid is an empty box" if vals.size == 1 else
+                "set image.solid_labels to the solid phase's values")
+        raise SceneError(f"image '{source}' has no solid voxel: none of its values ({shown}) is in "
+                         f"image.solid_labels = {list(solid_labels)}; {hint}")
     return ImageSample(_to_zyx(solid, axis_order), float(voxel_size_m), source=source,
                        solid_labels=tuple(solid_labels), info={"file_shape": list(arr.shape)})
 
@@ -313,9 +412,14 @@ def image_grey_from_array(arr, voxel_size_m, grey_range, axis_order="zyx", sourc
     with grey_range = (pore, solid)."""
     arr = np.asarray(arr)
     _check_3d(arr, source)
+    _check_numeric(arr, source)
     pore, solid = (float(g) for g in grey_range)
     frac = (arr.astype(np.float64) - pore) / (solid - pore)
     frac = np.clip(frac, 0.0, 1.0).astype(np.float32)
+    if not frac.any():
+        raise SceneError(f"image '{source}' has no solid: every voxel's grey value is at or beyond the pore value "
+                         f"image.grey_range[0] = {pore:g} (values {float(np.min(arr)):g} to {float(np.max(arr)):g}, "
+                         f"image.grey_range = [{pore:g}, {solid:g}]): an image without solid is an empty box")
     return ImageSample(np.zeros(frac.shape, dtype=bool), float(voxel_size_m), source=source, solid_labels=(),
                        info={"file_shape": list(arr.shape), "grey_range": [pore, solid]},
                        fraction=_to_zyx(frac, axis_order))

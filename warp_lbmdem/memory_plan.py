@@ -741,6 +741,39 @@ def _rank_level(lv: LevelPlan, ranks: int, n_grains: int, precision: str, sharp:
                      links=lv.links * f, buffer_cells_z=lv.buffer_cells_z)
 
 
+def _limit(scene, total, alias, cuda):
+    """(bytes or None, text): the memory a run may plan to use, and where the figure comes from."""
+    user = scene.run.memory_limit_gb
+    if user is not None:
+        return user * GiB, f"run.memory_limit_gb = {user:g}"
+    if total:
+        return DEVICE_FRACTION * total, (f"{DEVICE_FRACTION:.0%} of {alias}'s {_gib(total)} GiB"
+                                         f"{'' if cuda else ' of physical memory'}; set run.memory_limit_gb to "
+                                         f"change it")
+    return None, "device memory unknown; set run.memory_limit_gb for a limit"
+
+
+def _check_image_read(scene, total, alias, cuda):
+    """The image file's voxels (from its header: nothing read) and their segmentation must fit the host's
+    share of the limit before the file is read: an image of more voxels than memory is refused here
+    rather than by a MemoryError half-way through reading it."""
+    from .image import image_file_header
+
+    shape, dtype = image_file_header(scene.image)
+    voxels = math.prod(int(n) for n in shape)
+    item = dtype.itemsize if dtype is not None else 1
+    need = voxels * (item + 1 + (8 if scene.image.grey else 0))  # the array, the solid mask (a grey image: ε)
+    host = host_memory() if cuda else None
+    limit, text = _limit(scene, None if cuda else total, alias, False)
+    if cuda:
+        limit, text = ((DEVICE_FRACTION * host, f"{DEVICE_FRACTION:.0%} of the host's RAM") if host else
+                       (None, ""))
+    if limit is not None and need > limit:
+        raise SceneError(f"memory plan: reading image.file '{scene.image.file}' ({' x '.join(str(n) for n in shape)} "
+                         f"= {voxels:,} voxels{f' of {dtype}' if dtype is not None else ''}) needs ~{_gib(need)} GiB, "
+                         f"above the limit of {_gib(limit)} GiB ({text}); crop the image")
+
+
 def plan_memory(scene, packing=None, device=None, levels=None, device_info=None, image_shape=None,
                 image_porosity=None, ranks=1) -> MemoryPlan:
     """Plan a scene's memory before anything is allocated.
@@ -788,6 +821,8 @@ def plan_memory(scene, packing=None, device=None, levels=None, device_info=None,
         if image_shape is None:
             from .image import load_image, planned_orientation
 
+            if scene.image.file is not None:
+                _check_image_read(scene, total, alias, cuda)
             img = load_image(scene.image)  # (numpy) the voxels: the shape and the pore fraction
             image_shape = planned_orientation(img.solid.shape, scene)
             image_porosity = img.porosity
@@ -805,15 +840,7 @@ def plan_memory(scene, packing=None, device=None, levels=None, device_info=None,
         sharp = kind in ("permeability", "fluidization", "sphere_array", "settling_sphere") and \
             _config(scene, cuda)["sharp"]
         plans = [_rank_level(lv, int(ranks), n_g, scene.fluid.precision, sharp) for lv in plans]
-    user = scene.run.memory_limit_gb
-    if user is not None:
-        limit, text = user * GiB, f"run.memory_limit_gb = {user:g}"
-    elif total:
-        limit = DEVICE_FRACTION * total
-        text = (f"{DEVICE_FRACTION:.0%} of {alias}'s {_gib(total)} GiB"
-                f"{'' if cuda else ' of physical memory'}; set run.memory_limit_gb to change it")
-    else:
-        limit, text = None, "device memory unknown; set run.memory_limit_gb for a limit"
+    limit, text = _limit(scene, total, alias, cuda)
     host_total = host_memory() if cuda else None
     plan = MemoryPlan(scene=scene, device=alias, cuda=cuda, levels=plans, packing_bytes=packing_bytes, geometry=geo,
                       limit_bytes=limit, limit_text=text,

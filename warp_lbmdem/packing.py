@@ -264,6 +264,9 @@ def _read_packing_arrays(path, name):
         raise SceneError(f"packing file '{name}': no such file")
     if p.is_dir():
         raise SceneError(f"packing file '{name}' is a directory, not an .npz file; expected {PACKING_FORMAT}")
+    from .files import MAX_PACKING_BYTES, check_regular_file
+
+    check_regular_file(p, "packing file", MAX_PACKING_BYTES)  # not a FIFO or a device (opening one could block)
     try:
         with open(p, "rb") as f:
             head = f.read(8)
@@ -278,6 +281,11 @@ def _read_packing_arrays(path, name):
         looks = "text" if all(32 <= b < 127 or b in b"\t\r\n" for b in head) else "binary data"
         raise SceneError(f"packing file '{name}' is not an .npz archive (it starts with {looks} {head!r}, not a "
                          f"zip header); expected {PACKING_FORMAT}")
+    from .files import npz_members
+
+    # the known arrays measured from the zip directory and their headers before any is inflated
+    npz_members(p, f"packing file '{name}'", names=set(PACKING_REQUIRED + PACKING_OPTIONAL),
+                max_total=MAX_PACKING_BYTES)
     out = {}
     try:
         with np.load(p, allow_pickle=False) as z:

@@ -593,6 +593,9 @@ def _parse_literal(text: str):
         return tomllib.loads(f"v = {s}")["v"]
     except tomllib.TOMLDecodeError:
         pass
+    except RecursionError:
+        raise SceneError(f"--set value {s[:40]}… is nested too deeply (a scene's deepest value is a list of "
+                         f"[x, y, z] lists)") from None
     try:
         return float(s)  # TOML rejects '.5', '5.', '+.5e-3'
     except ValueError:
@@ -660,8 +663,17 @@ def _unknown_key_message(key: str) -> str:
     return f"unknown key '{key}' (allowed: {', '.join(allowed)}).{hint}"
 
 
+def _short_repr(value) -> str:
+    """repr of a value for a message: nesting and length bounded (a value nested thousands deep prints)."""
+    import reprlib
+
+    r = reprlib.Repr()
+    r.maxlevel, r.maxlist, r.maxstring, r.maxother = 4, 8, 80, 80
+    return r.repr(value)
+
+
 def _type_error(f: Field, what: str, value) -> SceneError:
-    return SceneError(f"{f.key} must be {what}, got {value!r}")
+    return SceneError(f"{f.key} must be {what}, got {_short_repr(value)}")
 
 
 def _is_number(v) -> bool:
@@ -677,7 +689,7 @@ def _coerce(f: Field, value):
         return value
     if t == "enum":
         if not isinstance(value, str) or value not in f.choices:
-            raise SceneError(f"{f.key} must be one of {', '.join(repr(c) for c in f.choices)}, got {value!r}")
+            raise SceneError(f"{f.key} must be one of {', '.join(repr(c) for c in f.choices)}, got {_short_repr(value)}")
         return value
     if t == "bool":
         if not isinstance(value, bool):
@@ -816,8 +828,11 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None, explicit=frozenset())
         p = Path(path)
         if not p.is_absolute() and base_dir is not None:
             p = base_dir / p
-        if not p.is_file():
+        if not os.path.lexists(p):
             raise SceneError(f"particles.file: cannot read packing file '{path}': no such file ({p})")
+        from .files import MAX_PACKING_BYTES, check_regular_file
+
+        check_regular_file(p, "particles.file", MAX_PACKING_BYTES)  # not a FIFO, a device or a folder
         v["particles.file"] = str(p.resolve())
 
     if v["run.min_steps"] > v["run.max_steps"]:
@@ -990,7 +1005,11 @@ def _check_image(v: dict[str, Any]) -> None:
         raise SceneError(f"image.file '{path}' is a folder: a folder is read as TIFF slices (image.format = "
                          f"'tiff'), got image.format = {fmt!r}")
     if not (p.is_file() or p.is_dir()):
-        raise SceneError(f"image.file: cannot read image file '{path}': no such file ({p})")
+        if not os.path.lexists(p):
+            raise SceneError(f"image.file: cannot read image file '{path}': no such file ({p})")
+        from .files import check_regular_file
+
+        check_regular_file(p, "image.file")  # a FIFO, a device: refused (its message names which)
     v["image.file"] = str(p.resolve())
     if fmt == "tiff" and not tifffile_available():
         raise SceneError(f"image.file '{path}' is a TIFF image: reading it needs the tifffile package "
@@ -1031,7 +1050,7 @@ def scene_from_dict(data: Mapping, overrides=None, *, source: str | None = None,
         if sec not in SECTIONS:
             raise SceneError(_unknown_key_message(str(sec)))
         if not isinstance(body, Mapping):
-            raise SceneError(f"[{sec}] must be a table of keys, got {body!r}")
+            raise SceneError(f"[{sec}] must be a table of keys, got {_short_repr(body)}")
         for name, value in body.items():
             key = f"{sec}.{name}"
             if key not in SCHEMA:
@@ -1088,14 +1107,17 @@ def load_scene(path_or_name, overrides: dict | list[str] | None = None) -> Scene
     if isinstance(path_or_name, Scene):
         return path_or_name.with_overrides(overrides)
     path = packaged_scene_path(path_or_name)
+    from .files import MAX_SCENE_BYTES, read_text_file
+
+    text = read_text_file(path, "scene file", MAX_SCENE_BYTES)  # a regular file of bounded size
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as e:
-        raise SceneError(f"cannot read scene file '{path}': {e.strerror or e}") from e
-    except UnicodeDecodeError as e:
-        raise SceneError(f"cannot read scene file '{path}': not UTF-8 text ({e})") from e
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"cannot parse scene file '{path}': {e}") from e
+    except RecursionError:
+        raise SceneError(f"cannot parse scene file '{path}': its values are nested too deeply (arrays or tables "
+                         f"within each other hundreds of levels deep; a scene's deepest value is a list of "
+                         f"[x, y, z] lists)") from None
     try:
         return scene_from_dict(data, overrides, source=str(path), base_dir=path.parent, default_name=path.stem)
     except SceneError as e:
