@@ -63,6 +63,7 @@ def _cmd_bench(args):
     from .distributed import rank_device, world
 
     args.device = rank_device(world(), args.device)  # several ranks: rank r on cuda:(r mod GPUs) for "cuda"
+    _check_bench_options(args)
     what = args.what
     rows = _EchoRows() if what == "all" else []
     cuda, n = _sizes(args)
@@ -95,6 +96,19 @@ def _cmd_bench(args):
     else:
         print(bench.format_table(rows))
     return EXIT_OK
+
+
+def _check_bench_options(args):
+    """The benchmark sizes checked like scene keys before anything is built (exit 2 naming the option)."""
+    from .options import in_range
+
+    in_range("--size", args.size, ge=2, what="a whole number of cells")
+    in_range("--steps", args.steps, ge=1, what="a whole number of steps")
+    in_range("--particles", args.particles, ge=1, what="a whole number of particles")
+    in_range("--grains", args.grains, ge=1, what="a whole number of grains")
+    in_range("--cells-per-diameter", args.cells_per_diameter, ge=4, le=64)  # domain.cells_per_diameter
+    in_range("--fluid-cells-per-diameter", args.fluid_cells_per_diameter, ge=4, le=64)
+    in_range("--threads", args.threads, ge=1, what="a whole number of threads")
 
 
 # what Warp's native start-up prints on a machine without the NVIDIA driver (a CPU-only laptop or CI)

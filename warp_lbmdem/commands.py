@@ -17,6 +17,8 @@ def _cmd_run(args):
 
 def _run(args, comm):
     from .distributed import rank_out_dir, remove_scratch
+    from .errors import SceneError
+    from .files import check_out_path, safe_run_name
     from .output import output_folder
     from .scene import load_scene, parse_set
 
@@ -30,20 +32,36 @@ def _run(args, comm):
         from .ladder import default_resolutions
 
         scene = scene.with_overrides({"run.resolutions": default_resolutions(scene)})
+    if args.ranks is not None and not getattr(args, "plan", False):
+        raise SceneError("--ranks is used only with --plan (a run takes the ranks it was started on: mpiexec -n N)")
     if getattr(args, "plan", False):  # dry run: the memory plan (warp_lbmdem/memory_plan.py), nothing allocated
         from .memory_plan import plan_memory
 
-        ranks = args.ranks if args.ranks else (comm.Get_size() if comm is not None else 1)
+        ranks = args.ranks if args.ranks is not None else (comm.Get_size() if comm is not None else 1)
         plan = plan_memory(scene, device=args.device, ranks=ranks)
         if comm is None or comm.Get_rank() == 0:
             print(plan.report())
         plan.check()
+        _check_generated_bed(scene)  # what the run refuses before its first DEM step
         return 0
-    out = rank_out_dir(comm, output_folder(args.out, scene.name))
+    if args.out:
+        check_out_path(args.out)
+    out = rank_out_dir(comm, output_folder(args.out, safe_run_name(scene.name)))
     try:
         return _run_scene_kind(args, scene, out, comm)
     finally:
         remove_scratch(comm, out)
+
+
+def _check_generated_bed(scene):
+    """A generated packing's grain count against the bed it must make (simulation.check_packable), for
+    every seed the run packs; a packing file or a scene without grains: nothing to check."""
+    if scene.kind not in ("permeability", "fluidization", "packing") or scene.particles.source != "generate":
+        return
+    from .simulation import check_packable
+
+    for seed in scene.particles.seeds or (scene.particles.seed,):
+        check_packable(scene, seed=seed)
 
 
 def _run_scene_kind(args, scene, out, comm):

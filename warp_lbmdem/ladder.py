@@ -228,6 +228,17 @@ def ladder_summary(rows, study):
     centre = k_ext if math.isfinite(k_ext) else k1
     band = [centre - half, centre + half] if math.isfinite(half) else [float("nan"), float("nan")]
     lo_f, hi_f = k1 - half, k1 + half
+    if math.isfinite(half) and (band[0] <= 0.0 or lo_f <= 0.0) and k1 > 0:
+        # a permeability is positive: a band that reaches k ≤ 0 holds no information (levels too coarse or
+        # too few for the GCI), so none is given
+        d["warnings"] = list(d.get("warnings", [])) + [
+            f"the band cannot be estimated: the GCI's half-width ({half:.4g} m/s) reaches k ≤ 0 about "
+            f"{centre:.4g} m/s (levels {'/'.join(str(level_n(r)) for r in rows)}: too coarse or too few; add a "
+            f"finer level, three levels or more)"]
+        d["band_from"] = "cannot be estimated"
+        half = float("nan")
+        band = [float("nan"), float("nan")]
+        lo_f = hi_f = float("nan")
     return {
         "levels": rows,
         "k_finest_m_s": k1,
@@ -262,6 +273,11 @@ def uncertainty_line(summary):
     if not math.isfinite(k):
         return (f"k = {summary['k_finest_m_s']:.4g} m/s at {level_n(lv[-1])} {unit} (levels {n}: no "
                 f"extrapolation: {'; '.join(summary['warnings']) or 'levels do not converge'})")
+    if not (_finite(lo) and _finite(hi)):
+        why = next((w for w in summary["warnings"] if w.startswith("the band cannot be estimated")),
+                   "the band cannot be estimated")
+        return (f"k = {k:.4g} m/s extrapolated (levels {n} {unit}, p = {summary['order_used']:.2f}; finest level "
+                f"{summary['k_finest_m_s']:.4g} m/s), no uncertainty band: {why}")
     rel = summary["uncertainty"]["relative"]
     st = summary["study"]
     flag = "" if summary["asymptotic"] else (
@@ -369,12 +385,17 @@ def samples_summary(per):
     std = float(k.std(ddof=1)) if n > 1 else float("nan")
     sem = std / math.sqrt(n)
     disc = [0.5 * (p["k_band_m_s"][1] - p["k_band_m_s"][0]) / p["k_m_s"] for p in per
-            if p.get("k_band_m_s") and all(math.isfinite(x) for x in p["k_band_m_s"])]
-    disc_rel = float(np.mean(disc)) if disc else float("nan")
+            if p.get("k_band_m_s") and all(_finite(x) for x in p["k_band_m_s"])]
+    # a sample whose ladder could not give a band: the band of the mean cannot be estimated either
+    unestimated = [p for p in per if p.get("k_band_m_s") and not all(_finite(x) for x in p["k_band_m_s"])]
+    disc_rel = float(np.mean(disc)) if disc and not unestimated else float("nan")
     scatter_rel = sem / mean
     total = math.sqrt(scatter_rel**2 + (disc_rel**2 if math.isfinite(disc_rel) else 0.0))
     holds = ["sample-to-sample scatter: standard error of the mean over %d packings (1 σ)" % n]
-    if math.isfinite(disc_rel):
+    if unestimated:
+        total = float("nan")
+        holds.append(f"no band: the discretisation band of {len(unestimated)} sample ladder(s) cannot be estimated")
+    elif math.isfinite(disc_rel):
         holds.append("discretisation: the mean band half-width (GCI, or its data-range floor) of the samples' "
                      "ladders, added in quadrature")
     else:
@@ -387,9 +408,17 @@ def samples_summary(per):
             "uncertainty": {"relative": total, "holds": holds}}
 
 
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x)
+
+
 def samples_line(summary):
     lo, hi = summary["k_band_m_s"]
     n = len(summary["samples"])
+    if not math.isfinite(summary["uncertainty"]["relative"]):
+        return (f"k = {summary['k_mean_m_s']:.4g} m/s (mean of {n} packings: scatter "
+                f"{summary['scatter_relative'] * 100:.1f} % between them), no uncertainty band: "
+                f"{summary['uncertainty']['holds'][-1]}")
     d = summary["discretisation_relative"]
     dtext = f", discretisation ±{d * 100:.1f} %" if math.isfinite(d) else ", discretisation not measured"
     return (f"k = {summary['k_mean_m_s']:.4g} m/s ± {summary['uncertainty']['relative'] * 100:.1f} % "

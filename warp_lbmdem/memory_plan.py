@@ -45,7 +45,7 @@ from .errors import SceneError
 from .references import mass_median_diameter
 from .units import check_conversion
 
-__all__ = ["MemoryPlan", "LevelPlan", "plan_memory", "device_memory", "host_memory", "INDEX_LIMIT",
+__all__ = ["MemoryPlan", "LevelPlan", "plan_memory", "check_box", "device_memory", "host_memory", "INDEX_LIMIT",
            "DEVICE_FRACTION"]
 
 GiB = float(2**30)
@@ -741,6 +741,33 @@ def _rank_level(lv: LevelPlan, ranks: int, n_grains: int, precision: str, sharp:
                      links=lv.links * f, buffer_cells_z=lv.buffer_cells_z)
 
 
+def check_box(shape, precision="fp32", device=None, what="bench lbm --size", ranks=1):
+    """An empty periodic box of ``shape`` (nx, ny, nz) cells as `lbmdem bench lbm` builds it (two lattice
+    states and the flags on the device, the start's velocity field and one state's stored populations on
+    the host), checked against the int32 cell index and 90 % of the device's memory (and of the host's on
+    CUDA) before anything is allocated; SceneError naming ``what`` otherwise. Returns the bytes planned."""
+    cells = math.prod(int(n) for n in shape)
+    if cells > INDEX_LIMIT:
+        raise SceneError(f"{what}: the box {' x '.join(str(int(n)) for n in shape)} = {cells:,} cells exceeds the "
+                         f"{INDEX_LIMIT:,} cells (2**31 - 1) that the kernels' int32 cell index addresses; use at "
+                         f"most {int(INDEX_LIMIT ** (1 / 3))} cells a side")
+    S = _STORE[precision]
+    C = 8 if precision == "fp64" else 4
+    dev_b = cells / max(int(ranks), 1) * (2 * (Q * S + 4 * C) + 1)
+    host_b = cells / max(int(ranks), 1) * (24 + Q * S) + STATE_BUILD_CHUNK
+    total, alias, cuda = device_memory(device)
+    checks = [(dev_b + (0 if cuda else host_b), total, alias)]
+    if cuda:
+        checks.append((host_b, host_memory(), "the host"))
+    for need, have, where in checks:
+        if have and need > DEVICE_FRACTION * have:
+            side = int(round(shape[0] * (DEVICE_FRACTION * have / need) ** (1 / 3)))
+            raise SceneError(f"{what}: the box {' x '.join(str(int(n)) for n in shape)} = {cells:,} cells needs "
+                             f"~{_gib(need)} GiB on {where}, above {DEVICE_FRACTION:.0%} of its {_gib(have)} GiB; "
+                             f"about {side} cells a side fit")
+    return dev_b + host_b
+
+
 def _limit(scene, total, alias, cuda):
     """(bytes or None, text): the memory a run may plan to use, and where the figure comes from."""
     user = scene.run.memory_limit_gb
@@ -834,7 +861,15 @@ def plan_memory(scene, packing=None, device=None, levels=None, device_info=None,
     packing_bytes = 0
     if kind in ("permeability", "fluidization", "packing") and p.source == "generate" and packing is None:
         packing_bytes = _packing_bytes(scene)
+    if isinstance(ranks, bool) or not isinstance(ranks, int) or ranks < 1:
+        raise SceneError(f"--ranks must be a whole number of MPI ranks ≥ 1, got {ranks!r}")
     plans = [_level(scene, geo, int(c), cuda) for c in levels]
+    for lv in plans if ranks > 1 else ():
+        nz = lv.shape[2]
+        if math.isfinite(nz) and ranks > int(nz) // 2:
+            raise SceneError(f"--ranks {ranks}: the lattice's {int(nz)} z-layers at {lv.cells_per_diameter} cells/d "
+                             f"split into blocks of fewer than 2 layers (a block needs 2: its two faces exchange with "
+                             f"the neighbours); use at most {max(int(nz) // 2, 1)} ranks")
     if ranks > 1:
         n_g = geo.n_grains if geo is not None else 0
         sharp = kind in ("permeability", "fluidization", "sphere_array", "settling_sphere") and \

@@ -213,7 +213,7 @@ _FIELDS = [
     _num("fluid.dynamic_viscosity_pa_s", "float", None, "Fluid dynamic viscosity μ (Pa·s), instead of fluid.kinematic_viscosity_m2_s: ν = μ / fluid.density_kg_m3 (the resolved scene keeps ν only). Both given: they must agree within 1e-9 (relative); an override of one replaces the other from the scene file.", gt=0),
     _num("fluid.tau", "float", 0.8, "LBM relaxation time τ (lattice units); with Δx it sets Δt = (τ−½)Δx²/(3ν).", gt=0.5, le=20),
     _enum("fluid.collision", ("trt", "bgk"), "Collision operator: TRT (τ-independent walls) or BGK (the source study's)."),
-    _num("fluid.magic_lambda", "float", 0.1875, "TRT magic parameter Λ = (1/ω⁺−½)(1/ω⁻−½); 3/16 puts bounce-back walls half-way.", gt=0),
+    _num("fluid.magic_lambda", "float", 0.1875, "TRT magic parameter Λ = (1/ω⁺−½)(1/ω⁻−½); 3/16 puts bounce-back walls half-way. Bounded to (0, 1], the range TRT is used in (1/12 advection, 1/6 diffusion, 3/16 half-way walls, 1/4 the most stable): a larger Λ slows the relaxation of the odd moments, τ⁻ = ½ + Λ/(τ − ½), and moves the bounce-back walls off half-way, so that k moves with Λ.", gt=0, le=1),
     _enum("fluid.precision", ("fp32", "fp64", "fp16"), "Storage/compute precision policy: fp32/fp32, fp64/fp64, or fp16 storage with fp32 arithmetic."),
     _enum("fluid.psm_weighting", ("nt", "epsilon"), "PSM weighting B: Noble–Torczynski formula B = ε(τ−½)/((1−ε)+(τ−½)), or B = ε."),
     _enum("fluid.psm_omega", ("particle", "source"), "PSM solid collision Ω^s uses f_−i^eq(U_f) (\"source\", Noble–Torczynski) or f_−i^eq(U_p) (\"particle\")."),
@@ -228,7 +228,7 @@ _FIELDS = [
     _num("domain.buffer_cells", "int", 4, "Fluid-only cells before and after the bed along the flow axis.", ge=0),
     _num("domain.size_m", "vec3", None, "Domain size [lx, ly, lz] (m) for scenes without a packing (poiseuille, settling_sphere, sphere_array).", gt=0),
     # [material]
-    _num("material.youngs_modulus_pa", "float", 6.1e8, "Grain Young's modulus E (Pa).", gt=0),
+    _num("material.youngs_modulus_pa", "float", 6.1e8, "Grain Young's modulus E (Pa); at most 1e13 Pa, above every solid (diamond ~1.2e12 Pa).", gt=0, le=1e13),
     _num("material.poisson_ratio", "float", 0.4, "Grain Poisson's ratio ν.", gt=-1, lt=0.5, interval=True),
     _num("material.friction", "float", 0.5, "Coulomb friction coefficient μ (grain–grain and grain–wall).", ge=0),
     _num("material.restitution", "float", 0.3, "Coefficient of restitution e (sets the contact damping).", gt=0, le=1, interval=True),
@@ -239,8 +239,8 @@ _FIELDS = [
     _enum("particles.source", ("generate", "file"), "Generate the packing by DEM, or read positions and radii from an .npz file."),
     _str("particles.file", None, "Packing file (.npz with 'positions' (N,3) m and 'radii' (N,) m); required when source = \"file\". Relative paths are relative to the scene file."),
     _num("particles.count", "int", 300, "Number of grains to generate (the bed must leave 2 d_max between its floor and top margins for the measurement: with the default sand at porosity 0.40, at least 233 grains; a smaller count is refused before any DEM step with the count needed).", ge=1),
-    _num("particles.size_min_m", "float", 0.5e-3, "Smallest grain diameter (m).", gt=0),
-    _num("particles.size_max_m", "float", 1.0e-3, "Largest grain diameter (m); must be > size_min_m.", gt=0),
+    _num("particles.size_min_m", "float", 0.5e-3, "Smallest grain diameter (m), 1e-7 m (clay) to 10 m.", ge=1e-7, le=10),
+    _num("particles.size_max_m", "float", 1.0e-3, "Largest grain diameter (m); must be > size_min_m, at most 10 m.", ge=1e-7, le=10),
     _num("particles.sieve_sizes_m", "float_list", None, "Optional grading curve: sieve openings (m), increasing, each in (size_min_m, size_max_m]. Class k holds the grains between the previous opening (size_min_m for k = 0) and sieve_sizes_m[k].", gt=0),
     _num("particles.sieve_mass_fractions", "float_list", None, "Mass fraction of each sieve class (same length as sieve_sizes_m, sum 1 within 1e-6). Without a curve, diameters are uniform by mass in [size_min_m, size_max_m].", ge=0),
     _num("particles.porosity", "float", 0.40, "Target porosity n of the packing.", ge=0.2, le=0.7, interval=True),
@@ -277,7 +277,7 @@ _FIELDS = [
          "the stable count is an error naming both time steps.", ge=0),
     _bool("run.allow_fast_particles", False, "Allow grain speeds above the lattice Mach limit instead of failing."),
     _num("run.stop_height_m", "float", None, "settling_sphere: stop when the sphere's centre is below this height (m) above the floor. A settling run never stops by the convergence test (its velocity plateaus mid-fall): it stops here or at run.max_steps.", gt=0),
-    _num("run.gravity_m_s2", "float", 9.81, "Gravitational acceleration g (m/s²), acting along −z.", ge=0),
+    _num("run.gravity_m_s2", "float", 9.81, "Gravitational acceleration g (m/s²), acting along −z. It must be > 0: the hydraulic gradient's head ΔP = i ρ_f g L, a settling sphere's weight and a deposition all need it; at most 1e4 m/s² (a geotechnical centrifuge's few hundred g).", gt=0, le=1e4),
     _num("run.memory_limit_gb", "float", None, "Most memory (GiB, 2³⁰ bytes) the run may plan to use on its device "
          "(`lbmdem run --plan` prints the plan; `--memory-limit-gb` sets it from the command line). Unset: 90 % of "
          "the device's memory (a GPU's, or the CPU's physical RAM). A scene whose lattice, DEM or packing stage "
@@ -885,6 +885,14 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None, explicit=frozenset())
                              f"a grain a moving bounce-back node: it needs particles.interior = 'bounce_back', got "
                              f"{v['particles.interior']!r}")
 
+    if v["domain.size_m"] is not None and kind not in ("poiseuille", "settling_sphere"):
+        raise SceneError(f"domain.size_m is used only by scene.kind 'poiseuille' and 'settling_sphere' (the box of a "
+                         f"scene without a packing), got scene.kind = '{kind}' (its box follows from "
+                         f"{'the image' if kind == 'image' else 'the spheres' if kind == 'sphere_array' else 'the packing'}"
+                         f"): leave it unset")
+    if v["flow.gradient_steps"] is not None and kind != "fluidization":
+        raise SceneError(f"flow.gradient_steps is used only by scene.kind = 'fluidization' (the gradients applied one "
+                         f"after the other), got scene.kind = '{kind}': set flow.hydraulic_gradient instead")
     for key in ("particles.release_position_m", "run.stop_height_m"):
         if v[key] is not None and kind != "settling_sphere":
             raise SceneError(f"{key} is used only by scene.kind = 'settling_sphere', got scene.kind = '{kind}': "
@@ -976,6 +984,14 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None, explicit=frozenset())
                              f"leave it unset")
     elif kind == "poiseuille":
         need("domain.size_m", "channel size [lx, ly, lz]")
+        # the duct has walls on its two lateral axes whatever domain.lateral says: an explicit other value is
+        # refused (it would be shown as applied), the default resolved to what the run does
+        if v["domain.lateral"] != "walls":
+            if "domain.lateral" in explicit:
+                raise SceneError(f"domain.lateral = {v['domain.lateral']!r} is not implemented for scene.kind = "
+                                 f"'poiseuille': its duct has walls on the two lateral axes (set 'walls' or leave "
+                                 f"it unset)")
+            v["domain.lateral"] = "walls"
     elif kind == "image":
         _check_image(v)
     elif kind == "fluidization":

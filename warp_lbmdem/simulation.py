@@ -1232,13 +1232,17 @@ def scene_packing(scene, device=None, log=None):
     return pk
 
 
-def _scene_packing(scene, device=None, log=None):
-    from .packing import Packing, SizeDistribution, bed_depth_estimate, min_packable_count, pack
+_BED_SHAPE = {"aspect": 3.0, "floor_margin": 1.0, "top_margin": 1.5}
 
-    log = log or (lambda msg: None)
+
+def check_packable(scene, seed=None):
+    """The packing a scene generates must leave its central region 2 d_max deep (what pack() checks on the
+    deposited bed), else a SceneError with the grain count needed: checked before any DEM step (and by
+    ``lbmdem run --plan``). Returns the size distribution."""
+    from .packing import SizeDistribution, bed_depth_estimate, min_packable_count
+
     p = scene.particles
-    if p.source == "file":
-        return Packing.load(p.file, log=log)
+    seed = p.seed if seed is None else seed
     classes = p.size_classes()
     if len(classes) == 1:
         dist = SizeDistribution.uniform(classes[0][0], classes[0][1])
@@ -1246,16 +1250,28 @@ def _scene_packing(scene, device=None, log=None):
         sizes = [c[1] for c in classes]
         passing = np.cumsum([c[2] for c in classes]) * 100.0
         dist = SizeDistribution.from_sieve([classes[0][0]] + sizes, [0.0] + list(passing))
-    shape = {"aspect": 3.0, "floor_margin": 1.0, "top_margin": 1.5}
+    shape = _BED_SHAPE
     # packable? the bed's central region (where the porosity and k are measured) must be 2 d_max deep
     # (pack() checks it on the deposited bed): refused here before any DEM step
-    _, depth, region = bed_depth_estimate(p.count, dist, p.porosity, seed=p.seed, **shape)
+    _, depth, region = bed_depth_estimate(p.count, dist, p.porosity, seed=seed, **shape)
     if region < 2.0:
-        need = min_packable_count(dist, p.porosity, 2.0, seed=p.seed, **shape)
+        need = min_packable_count(dist, p.porosity, 2.0, seed=seed, **shape)
         raise SceneError(f"particles.count = {p.count} makes a bed about {depth / dist.d_max:.2g} d_max deep, which "
                          f"leaves {max(region, 0.0):.2g} d_max between the floor and top margins "
                          f"({shape['floor_margin']:g} + {shape['top_margin']:g} d_max) for the measurement; it needs "
                          f"2 d_max: set particles.count ≥ {need} (particles.size_max_m = {dist.d_max:g} m)")
+    return dist
+
+
+def _scene_packing(scene, device=None, log=None):
+    from .packing import Packing, pack
+
+    log = log or (lambda msg: None)
+    p = scene.particles
+    if p.source == "file":
+        return Packing.load(p.file, log=log)
+    dist = check_packable(scene)
+    shape = _BED_SHAPE
     log(f"packing {p.count} grains to porosity {p.porosity} ...")
     return pack(target_porosity=p.porosity, n_particles=p.count, distribution=dist, lateral=scene.domain.lateral,
                 seed=p.seed, device=device, log=log, start_s=p.deposition_s, **shape)

@@ -149,6 +149,9 @@ def bench_lbm(size=64, steps=20, collision="trt", precision="fp32", device=None,
         comm = world()
     ranks = comm.Get_size() if comm is not None else 1
     nz = size * ranks if (weak and ranks > 1) else size
+    from ..memory_plan import check_box
+
+    check_box((size, size, nz), precision, device, ranks=ranks)  # refused before anything is allocated
     kw = dict(shape=(size, size, nz), tau=0.8, collision=collision, precision=precision, device=device)
     slab = None
     if ranks > 1:

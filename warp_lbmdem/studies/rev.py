@@ -277,8 +277,13 @@ def _cmd_rev(args):
     from ..output import output_folder
     from ..scene import parse_set
 
+    from ..options import in_range, out_folder
+
     overrides = parse_set(args.set or [])
     sizes = parse_sizes(args.sizes)
+    in_range("--tolerance", args.tolerance, gt=0, lt=1)
+    in_range("--max-tiles", args.max_tiles, ge=0, what="a whole number of sub-volumes")
+    out_folder(args.out)
     out = output_folder(args.out, "rev", Path(str(args.scene)).stem)
     if out.exists() and not out.is_dir():
         raise SceneError(f"--out '{out}' is a file: name a folder (rev.json and rev.png are written in it)")

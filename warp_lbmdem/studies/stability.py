@@ -263,13 +263,18 @@ def format_table(result, collision):
 
 
 # ---------------------------------------------------------------------------- command line
-def _floats(text):
-    return tuple(float(v) for v in text.split(",") if v.strip())
-
-
 def _cmd_stability(args):
+    from ..options import in_range, number_list, out_folder
     from ..output import output_folder
 
+    # every option checked before the reference case runs (the ranges of the scene keys they stand for)
+    taus = number_list("--taus", args.taus, gt=0.5, le=20)  # fluid.tau
+    machs = number_list("--machs", args.machs, gt=0, lt=1)  # a target peak Mach number, below the speed of sound
+    in_range("--cells", args.cells, ge=4, le=256, what="a whole number of cells")
+    in_range("--solid-fraction", args.solid_fraction, gt=0, le=math.pi / 6)  # (the simple cubic array's spheres touch)
+    in_range("--tolerance", args.tolerance, gt=0, lt=1)
+    in_range("--max-steps", args.max_steps, ge=1, what="a whole number of steps")
+    out_folder(args.out)
     out = output_folder(args.out, "stability")
     say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
     colls = tuple(c.strip() for c in args.collisions.split(",") if c.strip())
@@ -278,7 +283,11 @@ def _cmd_stability(args):
             from ..errors import SceneError
 
             raise SceneError(f"--collisions: {c!r} is not one of {COLLISIONS}")
-    result = stability_map(taus=_floats(args.taus), machs=_floats(args.machs), collisions=colls, cells=args.cells,
+    if not colls:
+        from ..errors import SceneError
+
+        raise SceneError(f"--collisions: no collision given (one or more of {', '.join(COLLISIONS)})")
+    result = stability_map(taus=taus, machs=machs, collisions=colls, cells=args.cells,
                            solid_fraction=args.solid_fraction, tolerance=args.tolerance, precision=args.precision,
                            max_steps=args.max_steps, device=args.device, log=say)
     paths = write_stability(result, out)

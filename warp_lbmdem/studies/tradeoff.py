@@ -393,8 +393,11 @@ def _cmd_tradeoff(args):
     from ..output import output_folder
     from ..scene import parse_set
 
+    from ..options import out_folder
+
     sweeps = parse_sweeps(args.sweep or [])
     overrides = parse_set(args.set or [])
+    out_folder(args.out)  # an existing file, an unusable name: refused before the sweep runs
     out = output_folder(args.out, "tradeoff", Path(str(args.scene)).stem)
     say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
     result = run_tradeoff(args.scene, sweeps, device=args.device, overrides=overrides,

@@ -175,7 +175,17 @@ def _tolerance_scale(value):
     if value is not None:
         return float(value)
     env = os.environ.get(TOLERANCE_SCALE_ENV)
-    return float(env) if env else 1.0
+    if not env:
+        return 1.0
+    try:
+        scale = float(env)
+    except ValueError:
+        scale = math.nan
+    if not (math.isfinite(scale) and scale >= 0):
+        from ..errors import SceneError
+
+        raise SceneError(f"${TOLERANCE_SCALE_ENV} must be a number ≥ 0, got {env!r}")
+    return scale
 
 
 def run_cases(names=None, quick=True, device=None, precision=None, tolerance_scale=None, log=None):
@@ -670,6 +680,11 @@ def cmd_validate(args):
     if hasattr(wp, "LOG_WARNING"):
         wp.config.log_level = wp.LOG_WARNING  # keep stdout to the table (no init / module-load lines)
     cases = select(args.cases)  # bad names fail before anything runs
+    from ..options import in_range, out_file
+
+    out_file(args.json, "--json")  # where the rows go: checked before the cases run
+    in_range("--tolerance-scale", args.tolerance_scale, ge=0)
+    _tolerance_scale(args.tolerance_scale)  # (its environment variable too)
     log = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
     results = run_cases([c.name for c in cases], quick=args.quick, device=args.device, precision=args.precision,
