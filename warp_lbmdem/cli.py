@@ -147,6 +147,59 @@ def init_warp(device=None):
             print(line, file=sys.stderr)
 
 
+def _cache_problem(path):
+    """Why the kernel cache folder ``path`` cannot be used (made and written), or None."""
+    import os
+    import tempfile
+
+    try:
+        os.makedirs(path, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as e:
+        return e.strerror or str(e)
+    return None
+
+
+def prepare_kernel_cache():
+    """Warp's kernel cache folder, checked before wp.init() creates it: WARP_CACHE_PATH that cannot be made
+    or written is a SceneError naming it; the default folder (under a read-only HOME, common on clusters)
+    falls back to a temporary cache, removed at exit, and says so on stderr."""
+    import os
+
+    import warp as wp
+
+    env = os.environ.get("WARP_CACHE_PATH")
+    if wp.config.kernel_cache_dir is not None:
+        return
+    if env is not None:
+        path = os.path.join(os.path.realpath(env), wp.config.version)
+        why = _cache_problem(path)
+        if why:
+            raise SceneError(f"WARP_CACHE_PATH = {env!r}: Warp's kernel cache folder '{path}' cannot be made or "
+                             f"written ({why}); set WARP_CACHE_PATH to a folder you can write, or unset it")
+        return
+    try:
+        from warp._src.thirdparty import appdirs
+
+        path = appdirs.user_cache_dir(appname="warp", appauthor="NVIDIA", version=wp.config.version)
+    except Exception:  # noqa: BLE001  (another Warp layout: Warp chooses and reports its folder itself)
+        return
+    why = _cache_problem(path)
+    if not why:
+        return
+    import atexit
+    import shutil
+    import tempfile
+
+    tmp = tempfile.mkdtemp(prefix="lbmdem-warp-cache-")
+    atexit.register(shutil.rmtree, tmp, ignore_errors=True)
+    wp.config.kernel_cache_dir = tmp
+    print(f"lbmdem: note: Warp's kernel cache folder '{path}' cannot be written ({why}): using a temporary cache "
+          f"'{tmp}', removed at exit (kernels compile again next time; set WARP_CACHE_PATH to a writable folder to "
+          f"keep them)", file=sys.stderr)
+
+
 def _check_device(device):
     """--device names a device this machine has, else a SceneError (exit 2) listing those it has."""
     if device is None:
@@ -216,6 +269,11 @@ def main(argv=None):
     wp.config.log_level = logging.WARNING
     parser = build_parser()
     args = parser.parse_args(argv)
+    try:
+        prepare_kernel_cache()
+    except SceneError as e:
+        print(f"lbmdem: error: {e}", file=sys.stderr)
+        return EXIT_INPUT
     init_warp(getattr(args, "device", None))
     from .distributed import world
 
