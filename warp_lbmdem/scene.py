@@ -122,6 +122,8 @@ class Field:
 
 
 def _fmt(x) -> str:
+    if isinstance(x, float) and abs(x) >= 1e6:
+        return f"{x:g}"  # 1e+13, not 10000000000000.0
     return repr(x) if isinstance(x, str) else str(x)
 
 
