@@ -135,7 +135,7 @@ def test_plan_refuses_what_the_run_refuses_at_once(capsys):
     ("settling_sphere", "material.youngs_modulus_pa", "1e300", "material.youngs_modulus_pa must be ≤ 1e+13"),
     ("settling_sphere", "run.gravity_m_s2", "0", "run.gravity_m_s2 must be > 0"),
     ("default", "run.gravity_m_s2", "1e9", "run.gravity_m_s2 must be ≤"),
-    ("default", "particles.size_min_m", "1e-300", "particles.size_min_m must be ≥"),
+    ("default", "particles.size_min_m", "1e-300", "particles.size_max_m / particles.size_min_m must be ≤ 1e"),
     ("default", "particles.size_max_m", "1e300", "particles.size_max_m must be ≤ 10"),
 ])
 def test_numeric_keys_are_bounded(scene, key, value, needle):

@@ -59,6 +59,9 @@ __all__ = [
     "WATER_DENSITY_KG_M3",
 ]
 
+#: the widest grading a scene may give: particles.size_max_m / particles.size_min_m (1 µm clay to 1 m boulders)
+MAX_GRADING_RATIO = 1e6
+
 #: Reference density for the specific gravity: rho_s = G_s * WATER_DENSITY_KG_M3.
 WATER_DENSITY_KG_M3 = 1000.0
 
@@ -241,8 +244,8 @@ _FIELDS = [
     _enum("particles.source", ("generate", "file"), "Generate the packing by DEM, or read positions and radii from an .npz file."),
     _str("particles.file", None, "Packing file (.npz with 'positions' (N,3) m and 'radii' (N,) m); required when source = \"file\". Relative paths are relative to the scene file."),
     _num("particles.count", "int", 300, "Number of grains to generate (the bed must leave 2 d_max between its floor and top margins for the measurement: with the default sand at porosity 0.40, at least 233 grains; a smaller count is refused before any DEM step with the count needed).", ge=1),
-    _num("particles.size_min_m", "float", 0.5e-3, "Smallest grain diameter (m), 1e-7 m (clay) to 10 m.", ge=1e-7, le=10),
-    _num("particles.size_max_m", "float", 1.0e-3, "Largest grain diameter (m); must be > size_min_m, at most 10 m.", ge=1e-7, le=10),
+    _num("particles.size_min_m", "float", 0.5e-3, "Smallest grain diameter (m), at most 10 m.", gt=0, le=10),
+    _num("particles.size_max_m", "float", 1.0e-3, "Largest grain diameter (m); must be > size_min_m, at most 10 m.", gt=0, le=10),
     _num("particles.sieve_sizes_m", "float_list", None, "Optional grading curve: sieve openings (m), increasing, each in (size_min_m, size_max_m]. Class k holds the grains between the previous opening (size_min_m for k = 0) and sieve_sizes_m[k].", gt=0),
     _num("particles.sieve_mass_fractions", "float_list", None, "Mass fraction of each sieve class (same length as sieve_sizes_m, sum 1 within 1e-6). Without a curve, diameters are uniform by mass in [size_min_m, size_max_m].", ge=0),
     _num("particles.porosity", "float", 0.40, "Target porosity n of the packing.", ge=0.2, le=0.7, interval=True),
@@ -802,6 +805,9 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None, explicit=frozenset())
     p_min, p_max = v["particles.size_min_m"], v["particles.size_max_m"]
     if not p_min < p_max:
         raise SceneError(f"particles.size_max_m must be > particles.size_min_m ({p_min}), got {p_max}")
+    if p_max > MAX_GRADING_RATIO * p_min:  # (clay to boulders; a wider grading's moments overflow)
+        raise SceneError(f"particles.size_max_m / particles.size_min_m must be ≤ {MAX_GRADING_RATIO:g} (a grading "
+                         f"from clay to boulders), got {p_max!r} / {p_min!r} = {p_max / p_min:.3g}")
 
     sizes, fracs = v["particles.sieve_sizes_m"], v["particles.sieve_mass_fractions"]
     if (sizes is None) != (fracs is None):
