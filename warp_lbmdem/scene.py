@@ -1209,7 +1209,7 @@ def scene_reference_markdown() -> str:
         rows.append(f"| `{f.key}` | {type_names[f.type]} | {default} | {allowed} | {desc} |")
     notes = [
         "",
-        "Cross-field rules: `particles.size_min_m < particles.size_max_m`; the sieve lists come together, "
+        "Cross-field rules: `particles.size_min_m < particles.size_max_m` and their ratio at most 1e6; the sieve lists come together, "
         "have the same length, increase, lie in (size_min_m, size_max_m] and the fractions sum to 1; "
         '`particles.source = "file"` needs `particles.file`; `flow.driver` must be one the scene kind implements (permeability and fluidization: `"pressure"`; sphere_array and poiseuille: `"body_force"`; image: `"pressure"` or `"body_force"`; `"auto"` picks the first); `image.mirror` needs an image with `flow.driver = "body_force"`; '
         "`run.min_steps ≤ run.max_steps`; `sphere_array` needs `particles.solid_fraction`, `particles.radius_m` and "
@@ -1219,6 +1219,9 @@ def scene_reference_markdown() -> str:
         "`fluid.dynamic_viscosity_pa_s` and `material.density_kg_m3` are other ways to give `fluid.kinematic_viscosity_m2_s` "
         "and `material.specific_gravity` (both of a pair must agree within 1e-9; the resolved scene keeps the latter); "
         "`particles.release_position_m` and `run.stop_height_m` are for `settling_sphere` only, whose box has walls on every "
-        "face (an explicit `domain.lateral = \"periodic\"` or `particles.source = \"file\"` is refused).",
+        "face (an explicit `domain.lateral = \"periodic\"` or `particles.source = \"file\"` is refused); `poiseuille`'s duct has "
+        "walls on its lateral axes (an explicit `domain.lateral = \"periodic\"` is refused, unset it resolves to "
+        "`\"walls\"`); `domain.size_m` is for `poiseuille` and `settling_sphere` only, `flow.gradient_steps` for "
+        "`fluidization` only (a kind that ignores a key refuses it rather than show it as applied).",
     ]
     return "\n".join(rows + notes) + "\n"
