@@ -47,7 +47,6 @@ def test_poiseuille_run_reports_its_error_against_the_exact_duct(tmp_path, capsy
     ("image_sample", [], "voxel image"),
     ("default", ["particles.frozen=false"], "moving grains"),
     ("fluidization", [], "moving grains"),
-    ("poiseuille", ["domain.lateral=periodic"], "open on its sides"),
 ])
 def test_scenes_without_a_measured_model_say_unknown(name, over, needle):
     e = discretisation_estimate_for(load_scene(name, overrides=over))

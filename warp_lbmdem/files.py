@@ -160,15 +160,19 @@ def npz_members(path, where, names=None, max_total=None):
     return out
 
 
-_UNSAFE = re.compile(r"[^A-Za-z0-9._+-]+")
+_UNSAFE = re.compile(r"[/\\\x00-\x1f\x7f:]+")
 
 
 def safe_run_name(name) -> str:
-    """``name`` as one folder name inside runs/: path separators, '..' and other characters outside
-    [A-Za-z0-9._+-] become '_', leading dots are dropped, at most 100 characters; 'run' if nothing is left."""
-    text = _UNSAFE.sub("_", str(name)).strip("_")
-    text = text.lstrip(".")
-    text = re.sub(r"\.{2,}", "_", text)[:100].strip("_")
+    """``name`` as one folder name inside runs/: path separators (/ and \\), ':' and control characters
+    become '_', a run of dots ('..') becomes '_', leading dots and spaces are dropped, at most 100
+    characters and 200 bytes; 'run' if nothing is left. Any other name is kept as it is."""
+    text = _UNSAFE.sub("_", str(name))
+    text = re.sub(r"\.{2,}", "_", text)
+    text = text.lstrip(". _")[:100]
+    while len(text.encode("utf-8", "surrogateescape")) > 200:  # (with the time appended, within a name's 255 bytes)
+        text = text[:-1]
+    text = text.strip("_ ")
     return text or "run"
 
 
