@@ -144,3 +144,36 @@ def test_a_device_as_a_raw_image_is_refused(tmp_path, capsys):
                      'voxel_size_m = 1e-5\n')
     rc, err = plan(scene, capsys)
     assert rc == 2 and "/dev/zero" in err and "a device" in err
+
+
+def _fuzz_image(rng):
+    """A small image of a random kind: labels of a random dtype and value set, floats with NaN or
+    fractions, text, a single value, or a valid rod."""
+    kind = rng.integers(7)
+    img = rod()
+    if kind == 0:
+        return img * int(rng.choice([1, 2, 255]))
+    if kind == 1:
+        return img.astype(rng.choice([np.uint16, np.int32, np.float64, bool]))
+    if kind == 2:
+        f = img.astype(np.float32) * rng.uniform(0.1, 2.0)
+        f[tuple(rng.integers(0, 6, 3))] = rng.choice([np.nan, np.inf, 0.5])
+        return f
+    if kind == 3:
+        return np.full((6, 6, 6), rng.integers(0, 3), np.uint8)
+    if kind == 4:
+        return np.where(img == 1, "s", "p")
+    if kind == 5:
+        return rng.integers(0, 3, (6, 5, 4)).astype(np.uint8)
+    return img[: rng.integers(1, 9)]
+
+
+@pytest.mark.parametrize("i", range(24))
+def test_fuzzed_images_plan_or_exit_2(i, tmp_path, capsys):
+    rng = np.random.default_rng(1000 + i)
+    np.save(tmp_path / "f.npy", _fuzz_image(rng))
+    labels = rng.choice(["", "solid_labels = [1]\n", "solid_labels = [255]\n", "solid_labels = [1, 2]\n"])
+    rc, err = plan(scene_for(tmp_path, "f.npy", labels), capsys)
+    assert rc in (0, 2), err
+    if rc == 2:
+        assert err.startswith("lbmdem: error: ") and err.count("\n") == 1, err

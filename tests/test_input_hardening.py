@@ -313,3 +313,37 @@ def test_an_unwritable_default_kernel_cache_falls_back_to_a_temporary_one(tmp_pa
     assert r.returncode == 0, r.stderr
     assert "temporary cache" in r.stderr and "Traceback" not in r.stderr
     assert "plan of scene poiseuille" in r.stdout
+
+
+_TOKENS = ["abc", "", ",", "nan", "inf", "-1", "0", "1e300", "0.8,0.8", "0.6,x", " ", "1,2,3", "-0", "1e-300"]
+
+
+@pytest.mark.parametrize("i", range(30))
+def test_fuzzed_command_options_never_start_work_on_bad_input(i, capsys, monkeypatch):
+    """Random values for the numeric options of stability and bench: exit 2 naming the option (argparse's
+    own exit 2 for a value that is not a number), or the work starts with values in range."""
+    from warp_lbmdem import bench
+    from warp_lbmdem.studies import stability
+
+    class Started(BaseException):  # (not an Exception: the command line would report it as an internal error)
+        pass
+
+    def started(*a, **k):
+        raise Started
+
+    monkeypatch.setattr(stability, "stability_map", started)
+    monkeypatch.setattr(bench, "bench_lbm", started)
+    rng = np.random.default_rng(2000 + i)
+    opt = str(rng.choice(["--taus", "--machs", "--cells", "--solid-fraction", "--tolerance", "--max-steps",
+                          "bench:--size", "bench:--steps", "bench:--threads"]))
+    tok = str(rng.choice(_TOKENS))
+    argv = (["bench", "lbm", opt[6:], tok] if opt.startswith("bench:") else ["stability", opt, tok])
+    try:
+        rc = main(argv)
+    except Started:
+        return  # (a value in range: the work would start)
+    except SystemExit as e:  # argparse: not an int / float at all
+        assert e.code == 2
+        return
+    err = capsys.readouterr().err
+    assert rc == 2 and opt.split(":")[-1] in err and "internal error" not in err, (argv, rc, err)
