@@ -45,7 +45,7 @@ from .errors import SceneError
 from .references import mass_median_diameter
 from .units import check_conversion
 
-__all__ = ["MemoryPlan", "LevelPlan", "plan_memory", "device_memory", "host_memory", "INDEX_LIMIT",
+__all__ = ["MemoryPlan", "LevelPlan", "plan_memory", "check_box", "device_memory", "host_memory", "INDEX_LIMIT",
            "DEVICE_FRACTION"]
 
 GiB = float(2**30)
@@ -741,6 +741,66 @@ def _rank_level(lv: LevelPlan, ranks: int, n_grains: int, precision: str, sharp:
                      links=lv.links * f, buffer_cells_z=lv.buffer_cells_z)
 
 
+def check_box(shape, precision="fp32", device=None, what="bench lbm --size", ranks=1):
+    """An empty periodic box of ``shape`` (nx, ny, nz) cells as `lbmdem bench lbm` builds it (two lattice
+    states and the flags on the device, the start's velocity field and one state's stored populations on
+    the host), checked against the int32 cell index and 90 % of the device's memory (and of the host's on
+    CUDA) before anything is allocated; SceneError naming ``what`` otherwise. Returns the bytes planned."""
+    cells = math.prod(int(n) for n in shape)
+    if cells > INDEX_LIMIT:
+        raise SceneError(f"{what}: the box {' x '.join(str(int(n)) for n in shape)} = {cells:,} cells exceeds the "
+                         f"{INDEX_LIMIT:,} cells (2**31 - 1) that the kernels' int32 cell index addresses; use at "
+                         f"most {int(INDEX_LIMIT ** (1 / 3))} cells a side")
+    S = _STORE[precision]
+    C = 8 if precision == "fp64" else 4
+    dev_b = cells / max(int(ranks), 1) * (2 * (Q * S + 4 * C) + 1)
+    host_b = cells / max(int(ranks), 1) * (24 + Q * S) + STATE_BUILD_CHUNK
+    total, alias, cuda = device_memory(device)
+    checks = [(dev_b + (0 if cuda else host_b), total, alias)]
+    if cuda:
+        checks.append((host_b, host_memory(), "the host"))
+    for need, have, where in checks:
+        if have and need > DEVICE_FRACTION * have:
+            side = int(round(shape[0] * (DEVICE_FRACTION * have / need) ** (1 / 3)))
+            raise SceneError(f"{what}: the box {' x '.join(str(int(n)) for n in shape)} = {cells:,} cells needs "
+                             f"~{_gib(need)} GiB on {where}, above {DEVICE_FRACTION:.0%} of its {_gib(have)} GiB; "
+                             f"about {side} cells a side fit")
+    return dev_b + host_b
+
+
+def _limit(scene, total, alias, cuda):
+    """(bytes or None, text): the memory a run may plan to use, and where the figure comes from."""
+    user = scene.run.memory_limit_gb
+    if user is not None:
+        return user * GiB, f"run.memory_limit_gb = {user:g}"
+    if total:
+        return DEVICE_FRACTION * total, (f"{DEVICE_FRACTION:.0%} of {alias}'s {_gib(total)} GiB"
+                                         f"{'' if cuda else ' of physical memory'}; set run.memory_limit_gb to "
+                                         f"change it")
+    return None, "device memory unknown; set run.memory_limit_gb for a limit"
+
+
+def _check_image_read(scene, total, alias, cuda):
+    """The image file's voxels (from its header: nothing read) and their segmentation must fit the host's
+    share of the limit before the file is read: an image of more voxels than memory is refused here
+    rather than by a MemoryError half-way through reading it."""
+    from .image import image_file_header
+
+    shape, dtype = image_file_header(scene.image)
+    voxels = math.prod(int(n) for n in shape)
+    item = dtype.itemsize if dtype is not None else 1
+    need = voxels * (item + 1 + (8 if scene.image.grey else 0))  # the array, the solid mask (a grey image: ε)
+    host = host_memory() if cuda else None
+    limit, text = _limit(scene, None if cuda else total, alias, False)
+    if cuda:
+        limit, text = ((DEVICE_FRACTION * host, f"{DEVICE_FRACTION:.0%} of the host's RAM") if host else
+                       (None, ""))
+    if limit is not None and need > limit:
+        raise SceneError(f"memory plan: reading image.file '{scene.image.file}' ({' x '.join(str(n) for n in shape)} "
+                         f"= {voxels:,} voxels{f' of {dtype}' if dtype is not None else ''}) needs ~{_gib(need)} GiB, "
+                         f"above the limit of {_gib(limit)} GiB ({text}); crop the image")
+
+
 def plan_memory(scene, packing=None, device=None, levels=None, device_info=None, image_shape=None,
                 image_porosity=None, ranks=1) -> MemoryPlan:
     """Plan a scene's memory before anything is allocated.
@@ -788,6 +848,8 @@ def plan_memory(scene, packing=None, device=None, levels=None, device_info=None,
         if image_shape is None:
             from .image import load_image, planned_orientation
 
+            if scene.image.file is not None:
+                _check_image_read(scene, total, alias, cuda)
             img = load_image(scene.image)  # (numpy) the voxels: the shape and the pore fraction
             image_shape = planned_orientation(img.solid.shape, scene)
             image_porosity = img.porosity
@@ -799,21 +861,21 @@ def plan_memory(scene, packing=None, device=None, levels=None, device_info=None,
     packing_bytes = 0
     if kind in ("permeability", "fluidization", "packing") and p.source == "generate" and packing is None:
         packing_bytes = _packing_bytes(scene)
+    if isinstance(ranks, bool) or not isinstance(ranks, int) or ranks < 1:
+        raise SceneError(f"--ranks must be a whole number of MPI ranks ≥ 1, got {ranks!r}")
     plans = [_level(scene, geo, int(c), cuda) for c in levels]
+    for lv in plans if ranks > 1 else ():
+        nz = lv.shape[2]
+        if math.isfinite(nz) and ranks > int(nz) // 2:
+            raise SceneError(f"--ranks {ranks}: the lattice's {int(nz)} z-layers at {lv.cells_per_diameter} cells/d "
+                             f"split into blocks of fewer than 2 layers (a block needs 2: its two faces exchange with "
+                             f"the neighbours); use at most {max(int(nz) // 2, 1)} ranks")
     if ranks > 1:
         n_g = geo.n_grains if geo is not None else 0
         sharp = kind in ("permeability", "fluidization", "sphere_array", "settling_sphere") and \
             _config(scene, cuda)["sharp"]
         plans = [_rank_level(lv, int(ranks), n_g, scene.fluid.precision, sharp) for lv in plans]
-    user = scene.run.memory_limit_gb
-    if user is not None:
-        limit, text = user * GiB, f"run.memory_limit_gb = {user:g}"
-    elif total:
-        limit = DEVICE_FRACTION * total
-        text = (f"{DEVICE_FRACTION:.0%} of {alias}'s {_gib(total)} GiB"
-                f"{'' if cuda else ' of physical memory'}; set run.memory_limit_gb to change it")
-    else:
-        limit, text = None, "device memory unknown; set run.memory_limit_gb for a limit"
+    limit, text = _limit(scene, total, alias, cuda)
     host_total = host_memory() if cuda else None
     plan = MemoryPlan(scene=scene, device=alias, cuda=cuda, levels=plans, packing_bytes=packing_bytes, geometry=geo,
                       limit_bytes=limit, limit_text=text,

@@ -59,6 +59,9 @@ __all__ = [
     "WATER_DENSITY_KG_M3",
 ]
 
+#: the widest grading a scene may give: particles.size_max_m / particles.size_min_m (1 µm clay to 1 m boulders)
+MAX_GRADING_RATIO = 1e6
+
 #: Reference density for the specific gravity: rho_s = G_s * WATER_DENSITY_KG_M3.
 WATER_DENSITY_KG_M3 = 1000.0
 
@@ -122,6 +125,8 @@ class Field:
 
 
 def _fmt(x) -> str:
+    if isinstance(x, float) and abs(x) >= 1e6:
+        return f"{x:g}"  # 1e+13, not 10000000000000.0
     return repr(x) if isinstance(x, str) else str(x)
 
 
@@ -213,7 +218,7 @@ _FIELDS = [
     _num("fluid.dynamic_viscosity_pa_s", "float", None, "Fluid dynamic viscosity μ (Pa·s), instead of fluid.kinematic_viscosity_m2_s: ν = μ / fluid.density_kg_m3 (the resolved scene keeps ν only). Both given: they must agree within 1e-9 (relative); an override of one replaces the other from the scene file.", gt=0),
     _num("fluid.tau", "float", 0.8, "LBM relaxation time τ (lattice units); with Δx it sets Δt = (τ−½)Δx²/(3ν).", gt=0.5, le=20),
     _enum("fluid.collision", ("trt", "bgk"), "Collision operator: TRT (τ-independent walls) or BGK (the source study's)."),
-    _num("fluid.magic_lambda", "float", 0.1875, "TRT magic parameter Λ = (1/ω⁺−½)(1/ω⁻−½); 3/16 puts bounce-back walls half-way.", gt=0),
+    _num("fluid.magic_lambda", "float", 0.1875, "TRT magic parameter Λ = (1/ω⁺−½)(1/ω⁻−½); 3/16 puts bounce-back walls half-way. Bounded to (0, 1], the range TRT is used in (1/12 advection, 1/6 diffusion, 3/16 half-way walls, 1/4 the most stable): a larger Λ slows the relaxation of the odd moments, τ⁻ = ½ + Λ/(τ − ½), and moves the bounce-back walls off half-way, so that k moves with Λ.", gt=0, le=1),
     _enum("fluid.precision", ("fp32", "fp64", "fp16"), "Storage/compute precision policy: fp32/fp32, fp64/fp64, or fp16 storage with fp32 arithmetic."),
     _enum("fluid.psm_weighting", ("nt", "epsilon"), "PSM weighting B: Noble–Torczynski formula B = ε(τ−½)/((1−ε)+(τ−½)), or B = ε."),
     _enum("fluid.psm_omega", ("particle", "source"), "PSM solid collision Ω^s uses f_−i^eq(U_f) (\"source\", Noble–Torczynski) or f_−i^eq(U_p) (\"particle\")."),
@@ -228,7 +233,7 @@ _FIELDS = [
     _num("domain.buffer_cells", "int", 4, "Fluid-only cells before and after the bed along the flow axis.", ge=0),
     _num("domain.size_m", "vec3", None, "Domain size [lx, ly, lz] (m) for scenes without a packing (poiseuille, settling_sphere, sphere_array).", gt=0),
     # [material]
-    _num("material.youngs_modulus_pa", "float", 6.1e8, "Grain Young's modulus E (Pa).", gt=0),
+    _num("material.youngs_modulus_pa", "float", 6.1e8, "Grain Young's modulus E (Pa); at most 1e13 Pa, above every solid (diamond ~1.2e12 Pa).", gt=0, le=1e13),
     _num("material.poisson_ratio", "float", 0.4, "Grain Poisson's ratio ν.", gt=-1, lt=0.5, interval=True),
     _num("material.friction", "float", 0.5, "Coulomb friction coefficient μ (grain–grain and grain–wall).", ge=0),
     _num("material.restitution", "float", 0.3, "Coefficient of restitution e (sets the contact damping).", gt=0, le=1, interval=True),
@@ -239,8 +244,8 @@ _FIELDS = [
     _enum("particles.source", ("generate", "file"), "Generate the packing by DEM, or read positions and radii from an .npz file."),
     _str("particles.file", None, "Packing file (.npz with 'positions' (N,3) m and 'radii' (N,) m); required when source = \"file\". Relative paths are relative to the scene file."),
     _num("particles.count", "int", 300, "Number of grains to generate (the bed must leave 2 d_max between its floor and top margins for the measurement: with the default sand at porosity 0.40, at least 233 grains; a smaller count is refused before any DEM step with the count needed).", ge=1),
-    _num("particles.size_min_m", "float", 0.5e-3, "Smallest grain diameter (m).", gt=0),
-    _num("particles.size_max_m", "float", 1.0e-3, "Largest grain diameter (m); must be > size_min_m.", gt=0),
+    _num("particles.size_min_m", "float", 0.5e-3, "Smallest grain diameter (m), at most 10 m.", gt=0, le=10),
+    _num("particles.size_max_m", "float", 1.0e-3, "Largest grain diameter (m); must be > size_min_m, at most 10 m.", gt=0, le=10),
     _num("particles.sieve_sizes_m", "float_list", None, "Optional grading curve: sieve openings (m), increasing, each in (size_min_m, size_max_m]. Class k holds the grains between the previous opening (size_min_m for k = 0) and sieve_sizes_m[k].", gt=0),
     _num("particles.sieve_mass_fractions", "float_list", None, "Mass fraction of each sieve class (same length as sieve_sizes_m, sum 1 within 1e-6). Without a curve, diameters are uniform by mass in [size_min_m, size_max_m].", ge=0),
     _num("particles.porosity", "float", 0.40, "Target porosity n of the packing.", ge=0.2, le=0.7, interval=True),
@@ -277,7 +282,7 @@ _FIELDS = [
          "the stable count is an error naming both time steps.", ge=0),
     _bool("run.allow_fast_particles", False, "Allow grain speeds above the lattice Mach limit instead of failing."),
     _num("run.stop_height_m", "float", None, "settling_sphere: stop when the sphere's centre is below this height (m) above the floor. A settling run never stops by the convergence test (its velocity plateaus mid-fall): it stops here or at run.max_steps.", gt=0),
-    _num("run.gravity_m_s2", "float", 9.81, "Gravitational acceleration g (m/s²), acting along −z.", ge=0),
+    _num("run.gravity_m_s2", "float", 9.81, "Gravitational acceleration g (m/s²), acting along −z. It must be > 0: the hydraulic gradient's head ΔP = i ρ_f g L, a settling sphere's weight and a deposition all need it; at most 1e4 m/s² (a geotechnical centrifuge's few hundred g).", gt=0, le=1e4),
     _num("run.memory_limit_gb", "float", None, "Most memory (GiB, 2³⁰ bytes) the run may plan to use on its device "
          "(`lbmdem run --plan` prints the plan; `--memory-limit-gb` sets it from the command line). Unset: 90 % of "
          "the device's memory (a GPU's, or the CPU's physical RAM). A scene whose lattice, DEM or packing stage "
@@ -593,6 +598,9 @@ def _parse_literal(text: str):
         return tomllib.loads(f"v = {s}")["v"]
     except tomllib.TOMLDecodeError:
         pass
+    except RecursionError:
+        raise SceneError(f"--set value {s[:40]}… is nested too deeply (a scene's deepest value is a list of "
+                         f"[x, y, z] lists)") from None
     try:
         return float(s)  # TOML rejects '.5', '5.', '+.5e-3'
     except ValueError:
@@ -660,8 +668,17 @@ def _unknown_key_message(key: str) -> str:
     return f"unknown key '{key}' (allowed: {', '.join(allowed)}).{hint}"
 
 
+def _short_repr(value) -> str:
+    """repr of a value for a message: nesting and length bounded (a value nested thousands deep prints)."""
+    import reprlib
+
+    r = reprlib.Repr()
+    r.maxlevel, r.maxlist, r.maxstring, r.maxother = 4, 8, 80, 80
+    return r.repr(value)
+
+
 def _type_error(f: Field, what: str, value) -> SceneError:
-    return SceneError(f"{f.key} must be {what}, got {value!r}")
+    return SceneError(f"{f.key} must be {what}, got {_short_repr(value)}")
 
 
 def _is_number(v) -> bool:
@@ -677,7 +694,7 @@ def _coerce(f: Field, value):
         return value
     if t == "enum":
         if not isinstance(value, str) or value not in f.choices:
-            raise SceneError(f"{f.key} must be one of {', '.join(repr(c) for c in f.choices)}, got {value!r}")
+            raise SceneError(f"{f.key} must be one of {', '.join(repr(c) for c in f.choices)}, got {_short_repr(value)}")
         return value
     if t == "bool":
         if not isinstance(value, bool):
@@ -788,6 +805,9 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None, explicit=frozenset())
     p_min, p_max = v["particles.size_min_m"], v["particles.size_max_m"]
     if not p_min < p_max:
         raise SceneError(f"particles.size_max_m must be > particles.size_min_m ({p_min}), got {p_max}")
+    if p_max > MAX_GRADING_RATIO * p_min:  # (clay to boulders; a wider grading's moments overflow)
+        raise SceneError(f"particles.size_max_m / particles.size_min_m must be ≤ {MAX_GRADING_RATIO:g} (a grading "
+                         f"from clay to boulders), got {p_max!r} / {p_min!r} = {p_max / p_min:.3g}")
 
     sizes, fracs = v["particles.sieve_sizes_m"], v["particles.sieve_mass_fractions"]
     if (sizes is None) != (fracs is None):
@@ -816,8 +836,11 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None, explicit=frozenset())
         p = Path(path)
         if not p.is_absolute() and base_dir is not None:
             p = base_dir / p
-        if not p.is_file():
+        if not os.path.lexists(p):
             raise SceneError(f"particles.file: cannot read packing file '{path}': no such file ({p})")
+        from .files import MAX_PACKING_BYTES, check_regular_file
+
+        check_regular_file(p, "particles.file", MAX_PACKING_BYTES)  # not a FIFO, a device or a folder
         v["particles.file"] = str(p.resolve())
 
     if v["run.min_steps"] > v["run.max_steps"]:
@@ -870,6 +893,14 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None, explicit=frozenset())
                              f"a grain a moving bounce-back node: it needs particles.interior = 'bounce_back', got "
                              f"{v['particles.interior']!r}")
 
+    if v["domain.size_m"] is not None and kind not in ("poiseuille", "settling_sphere"):
+        raise SceneError(f"domain.size_m is used only by scene.kind 'poiseuille' and 'settling_sphere' (the box of a "
+                         f"scene without a packing), got scene.kind = '{kind}' (its box follows from "
+                         f"{'the image' if kind == 'image' else 'the spheres' if kind == 'sphere_array' else 'the packing'}"
+                         f"): leave it unset")
+    if v["flow.gradient_steps"] is not None and kind != "fluidization":
+        raise SceneError(f"flow.gradient_steps is used only by scene.kind = 'fluidization' (the gradients applied one "
+                         f"after the other), got scene.kind = '{kind}': set flow.hydraulic_gradient instead")
     for key in ("particles.release_position_m", "run.stop_height_m"):
         if v[key] is not None and kind != "settling_sphere":
             raise SceneError(f"{key} is used only by scene.kind = 'settling_sphere', got scene.kind = '{kind}': "
@@ -961,6 +992,14 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None, explicit=frozenset())
                              f"leave it unset")
     elif kind == "poiseuille":
         need("domain.size_m", "channel size [lx, ly, lz]")
+        # the duct has walls on its two lateral axes whatever domain.lateral says: an explicit other value is
+        # refused (it would be shown as applied), the default resolved to what the run does
+        if v["domain.lateral"] != "walls":
+            if "domain.lateral" in explicit:
+                raise SceneError(f"domain.lateral = {v['domain.lateral']!r} is not implemented for scene.kind = "
+                                 f"'poiseuille': its duct has walls on the two lateral axes (set 'walls' or leave "
+                                 f"it unset)")
+            v["domain.lateral"] = "walls"
     elif kind == "image":
         _check_image(v)
     elif kind == "fluidization":
@@ -990,7 +1029,11 @@ def _check_image(v: dict[str, Any]) -> None:
         raise SceneError(f"image.file '{path}' is a folder: a folder is read as TIFF slices (image.format = "
                          f"'tiff'), got image.format = {fmt!r}")
     if not (p.is_file() or p.is_dir()):
-        raise SceneError(f"image.file: cannot read image file '{path}': no such file ({p})")
+        if not os.path.lexists(p):
+            raise SceneError(f"image.file: cannot read image file '{path}': no such file ({p})")
+        from .files import check_regular_file
+
+        check_regular_file(p, "image.file")  # a FIFO, a device: refused (its message names which)
     v["image.file"] = str(p.resolve())
     if fmt == "tiff" and not tifffile_available():
         raise SceneError(f"image.file '{path}' is a TIFF image: reading it needs the tifffile package "
@@ -1031,7 +1074,7 @@ def scene_from_dict(data: Mapping, overrides=None, *, source: str | None = None,
         if sec not in SECTIONS:
             raise SceneError(_unknown_key_message(str(sec)))
         if not isinstance(body, Mapping):
-            raise SceneError(f"[{sec}] must be a table of keys, got {body!r}")
+            raise SceneError(f"[{sec}] must be a table of keys, got {_short_repr(body)}")
         for name, value in body.items():
             key = f"{sec}.{name}"
             if key not in SCHEMA:
@@ -1088,14 +1131,17 @@ def load_scene(path_or_name, overrides: dict | list[str] | None = None) -> Scene
     if isinstance(path_or_name, Scene):
         return path_or_name.with_overrides(overrides)
     path = packaged_scene_path(path_or_name)
+    from .files import MAX_SCENE_BYTES, read_text_file
+
+    text = read_text_file(path, "scene file", MAX_SCENE_BYTES)  # a regular file of bounded size
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as e:
-        raise SceneError(f"cannot read scene file '{path}': {e.strerror or e}") from e
-    except UnicodeDecodeError as e:
-        raise SceneError(f"cannot read scene file '{path}': not UTF-8 text ({e})") from e
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"cannot parse scene file '{path}': {e}") from e
+    except RecursionError:
+        raise SceneError(f"cannot parse scene file '{path}': its values are nested too deeply (arrays or tables "
+                         f"within each other hundreds of levels deep; a scene's deepest value is a list of "
+                         f"[x, y, z] lists)") from None
     try:
         return scene_from_dict(data, overrides, source=str(path), base_dir=path.parent, default_name=path.stem)
     except SceneError as e:
@@ -1163,7 +1209,7 @@ def scene_reference_markdown() -> str:
         rows.append(f"| `{f.key}` | {type_names[f.type]} | {default} | {allowed} | {desc} |")
     notes = [
         "",
-        "Cross-field rules: `particles.size_min_m < particles.size_max_m`; the sieve lists come together, "
+        "Cross-field rules: `particles.size_min_m < particles.size_max_m` and their ratio at most 1e6; the sieve lists come together, "
         "have the same length, increase, lie in (size_min_m, size_max_m] and the fractions sum to 1; "
         '`particles.source = "file"` needs `particles.file`; `flow.driver` must be one the scene kind implements (permeability and fluidization: `"pressure"`; sphere_array and poiseuille: `"body_force"`; image: `"pressure"` or `"body_force"`; `"auto"` picks the first); `image.mirror` needs an image with `flow.driver = "body_force"`; '
         "`run.min_steps ≤ run.max_steps`; `sphere_array` needs `particles.solid_fraction`, `particles.radius_m` and "
@@ -1173,6 +1219,9 @@ def scene_reference_markdown() -> str:
         "`fluid.dynamic_viscosity_pa_s` and `material.density_kg_m3` are other ways to give `fluid.kinematic_viscosity_m2_s` "
         "and `material.specific_gravity` (both of a pair must agree within 1e-9; the resolved scene keeps the latter); "
         "`particles.release_position_m` and `run.stop_height_m` are for `settling_sphere` only, whose box has walls on every "
-        "face (an explicit `domain.lateral = \"periodic\"` or `particles.source = \"file\"` is refused).",
+        "face (an explicit `domain.lateral = \"periodic\"` or `particles.source = \"file\"` is refused); `poiseuille`'s duct has "
+        "walls on its lateral axes (an explicit `domain.lateral = \"periodic\"` is refused, unset it resolves to "
+        "`\"walls\"`); `domain.size_m` is for `poiseuille` and `settling_sphere` only, `flow.gradient_steps` for "
+        "`fluidization` only (a kind that ignores a key refuses it rather than show it as applied).",
     ]
     return "\n".join(rows + notes) + "\n"
