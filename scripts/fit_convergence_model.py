@@ -2,13 +2,17 @@
 lines) and write warp_lbmdem/data/convergence_default_bed.json, which single-level runs use for their
 discretisation estimate (warp_lbmdem.convergence.discretisation_estimate_for).
 
-usage: python scripts/fit_convergence_model.py OUT.json [--k-inf-from BOUNDARY] STUDY.jsonl [...]
+usage: python scripts/fit_convergence_model.py OUT.json [--k-inf-from BOUNDARY | --limit K LO HI BASIS]
+       STUDY.jsonl [...]
 
 k_inf is the Richardson extrapolation of the three finest levels (observed order; the expected order 2
 when the three do not converge monotonically); with --k-inf-from every model takes that boundary's
 k_inf (the bed's grid-converged k does not depend on the boundary model: a model measured at coarse
 levels only gets the limit the finest study measured).  a and p are then fitted by least squares to
-log(k − k_inf) against log N over the levels with k − k_inf of one sign.
+log(k − k_inf) against log N over the levels with k − k_inf of one sign; where the error changes sign
+between the levels, k − k_inf = a N^-2 + b N^-q (second order, and one higher-order term).  --limit K LO HI BASIS: every
+model takes the bed's measured grid limit K (m/s), known to [LO, HI], for the reason BASIS (written into
+the file's "limit" record, which the default_bed_ladder validation row compares with).
 """
 
 import json
@@ -29,19 +33,53 @@ def fit(levels, ks, k_inf=None):
     st = convergence_study(n[-3:], k[-3:]).as_dict()
     if k_inf is None:
         k_inf = st["f_ext"]
-    d = k - k_inf
-    use = np.sign(d) == np.sign(d[0])
-    slope, icept = np.polyfit(np.log(n[use]), np.log(np.abs(d[use])), 1)
-    return {"k_inf": float(k_inf), "a": float(np.sign(d[0]) * np.exp(icept)), "p": float(-slope),
-            "levels": [int(x) for x in n], "k": [float(x) for x in k], "finest_three": st["levels"],
-            "observed_order_finest": st["p_observed"], "warnings": st["warnings"]}
+    e = (k - k_inf) / k_inf  # the relative error each level's k has
+    out = {"k_inf": float(k_inf), "levels": [int(x) for x in n], "k": [float(x) for x in k],
+           "finest_three": st["levels"], "observed_order_finest": st["p_observed"], "warnings": st["warnings"]}
+    # least squares in the relative error itself (what a single run's estimate is used for): one term
+    # e = c N^-p, or, where the error changes sign between the levels, a second-order leading term and
+    # one higher-order term of the other sign, e = c N^-2 + c2 N^-q
+    two = not np.all(np.sign(e) == np.sign(e[0])) and len(n) >= 5
+    best = None
+    # two terms: each level's error to about a tenth of itself (a fine level's to 0.1 %); one term: plain
+    w = 1.0 / (np.abs(e) + 0.01) if two else np.ones_like(e)
+    for x in np.arange(2.2 if two else 0.5, 8.0, 0.005):
+        A = np.stack([n**-2.0, n**-x], 1) if two else (n**-x)[:, None]
+        coef, *_ = np.linalg.lstsq(A * w[:, None], e * w, rcond=None)
+        r = float(np.sum(((A @ coef - e) * w) ** 2))
+        if best is None or r < best[0]:
+            best = (r, x, coef)
+    r, x, coef = best
+    if two:
+        out.update(a=float(coef[0] * k_inf), p=2.0, b=float(coef[1] * k_inf), q=float(x))
+    else:
+        out.update(a=float(coef[0] * k_inf), p=float(x))
+    A = np.stack([n**-2.0, n**-x], 1) if two else (n**-x)[:, None]
+    out["residual_rms_relative"] = float(np.sqrt(np.mean((A @ coef - e) ** 2)))
+    return out
+    # the error changes sign between the levels: a second-order leading term and one higher-order term of
+    # the other sign, k − k_inf = a N^-2 + b N^-q, (a, b) by least squares relative to k for each q
+    best = None
+    for q in np.arange(2.05, 8.0, 0.01):
+        A = np.stack([n**-2.0, n**-q], 1) / k[:, None]
+        coef, *_ = np.linalg.lstsq(A, d / k, rcond=None)
+        r = float(np.sum((A @ coef - d / k) ** 2))
+        if best is None or r < best[0]:
+            best = (r, q, coef)
+    _, q, (a, b) = best
+    out.update(a=float(a), p=2.0, b=float(b), q=float(q),
+               residual_rms_relative=float(np.sqrt(best[0] / len(n))))
+    return out
 
 
 def main(argv):
     out, files = argv[0], argv[1:]
-    common = None
+    common = limit = None
     if files and files[0] == "--k-inf-from":
         common, files = files[1], files[2:]
+    elif files and files[0] == "--limit":
+        limit = {"k_m_s": float(files[1]), "range_m_s": [float(files[2]), float(files[3])], "basis": files[4]}
+        files = files[5:]
     rows = defaultdict(dict)
     meta = {}
     for f in files:
@@ -52,18 +90,23 @@ def main(argv):
                 meta.setdefault(r["boundary"], set()).add(r.get("device", "?"))
     models = {}
     k_common = fit(list(rows[common]), list(rows[common].values()))["k_inf"] if common else None
+    if limit is not None:
+        k_common = limit["k_m_s"]
     for b, byn in rows.items():
         if len(byn) >= 4:
-            models[b] = fit(list(byn), list(byn.values()), k_inf=None if b == common else k_common)
+            models[b] = fit(list(byn), list(byn.values()), k_inf=None if (b == common and limit is None) else k_common)
             models[b]["devices"] = sorted(meta[b])
-            models[b]["k_inf_from"] = common if (common and b != common) else b
+            models[b]["k_inf_from"] = "limit" if limit else (common if (common and b != common) else b)
     doc = {"about": "the default bed (scenes/default.toml's packing) at several resolutions, k(N) = k_inf + a N^-p "
                     "per fluid.solid_boundary[:interpolation]; written by scripts/fit_convergence_model.py from "
                     "scripts/converge_study.py runs (docs/accuracy.md)", "models": models}
+    if limit is not None:
+        doc["limit"] = limit
     with open(out, "w") as fh:
         json.dump(doc, fh, indent=1)
     for b, m in models.items():
-        print(b, f"k_inf={m['k_inf']:.5g} a={m['a']:.4g} p={m['p']:.3f}", m["levels"])
+        print(b, f"k_inf={m['k_inf']:.5g} a={m['a']:.4g} p={m['p']:.3f}", f"b={m.get('b', 0):.4g} q={m.get('q', 0):.3f}",
+              m["levels"])
 
 
 if __name__ == "__main__":

@@ -824,8 +824,9 @@ def prolong_field(values, origin_coarse, dx_coarse, shape_fine, origin_fine, dx_
 
 
 # ---------------------------------------------------------------------------- single levels
-# the default bed's measured convergence per boundary model (scripts/default_bed_convergence.py
-# writes it: levels from 6 to 32 cells/d on the CPU, docs/accuracy.md), as k(N) = k_inf + a N^-p
+# the default bed's measured convergence per boundary model (scripts/fit_convergence_model.py writes it
+# from levels of 6 to 64 cells/d on the CPU and an H100, docs/accuracy.md), as k(N) = k_inf + a N^-p
+# [+ b N^-q], k_inf the bed's measured grid limit (its "limit" record)
 CONVERGENCE_DATA = Path(__file__).parent / "data" / "convergence_default_bed.json"
 
 
@@ -878,8 +879,9 @@ def discretisation_estimate_for(scene, n=None):
     lo, hi = model["levels"][0], model["levels"][-1]
     # relative to the grid-converged k (the convention of docs/accuracy.md's tables): k_run = k_inf (1 + e),
     # e = a N^-p / k_inf (discretisation_estimate's is relative to the run's own k instead)
-    k_inf, a, p = (float(model[x]) for x in ("k_inf", "a", "p"))
-    e = _model_term(a, p, n) / k_inf if k_inf > 0 and math.isfinite(k_inf) else float("nan")
+    # (a second term b N^-q where the measured error changes sign between the levels)
+    k_inf, a, p, b, q = (float(model.get(x, 0.0)) for x in ("k_inf", "a", "p", "b", "q"))
+    e = (_model_term(a, p, n) + _model_term(b, q, n)) / k_inf if k_inf > 0 and math.isfinite(k_inf) else float("nan")
     if not math.isfinite(e):
         return {"relative": float("nan"), "basis": f"unknown: the measured convergence model for {key} is not usable "
                                                    f"(k_inf = {k_inf:g})"}

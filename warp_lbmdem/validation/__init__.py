@@ -583,11 +583,11 @@ def _default_bed_ladder(quick, device, precision):
     from ..ladder import run_ladder
     from ..scene import load_scene
 
-    model = json.loads(CONVERGENCE_DATA.read_text())["models"]["interpolated:cli"]
-    k_lim = model["k_inf"]
-    three = "/".join(str(int(n)) for n in sorted(model["finest_three"]))
-    src = (f"the same bed's plateau, Richardson through its CLI levels {three} cells/d50 "
-           "(warp_lbmdem/data/convergence_default_bed.json)")
+    limit = json.loads(CONVERGENCE_DATA.read_text())["limit"]
+    k_lim = limit["k_m_s"]
+    lo_lim, hi_lim = limit["range_m_s"]
+    src = (f"the same bed's grid limit, {lo_lim:.5g}-{hi_lim:.5g} m/s: three boundary rules at 48 cells/d50 and "
+           "the CLI's Richardson extrapolation through 48/64 (warp_lbmdem/data/convergence_default_bed.json)")
     t0 = time.perf_counter()
     sc = load_scene("default", overrides=["run.output_frames=0", f"fluid.precision={_p(precision)}"])
     with tempfile.TemporaryDirectory() as tmp:
