@@ -192,7 +192,7 @@ def test_bad_ladder_and_boundary_keys_exit_2(over, needle, capsys, tmp_path):
 
 
 def test_samples_summary_arithmetic():
-    from warp_lbmdem.ladder import samples_summary
+    from warp_lbmdem.ladder import samples_summary, student_t975
 
     per = [{"seed": s, "k_m_s": k, "porosity": 0.4, "k_band_m_s": [0.97 * k, 1.03 * k]}
            for s, k in zip((0, 1, 2), (1.00e-3, 1.02e-3, 1.04e-3))]
@@ -201,12 +201,84 @@ def test_samples_summary_arithmetic():
     assert out["k_std_m_s"] == pytest.approx(0.02e-3)  # sample standard deviation
     sem = 0.02e-3 / math.sqrt(3)
     assert out["k_sem_m_s"] == pytest.approx(sem)
-    total = math.sqrt((sem / 1.02e-3) ** 2 + 0.03**2)
-    assert out["uncertainty"]["relative"] == pytest.approx(total)
-    assert out["k_band_m_s"] == pytest.approx([1.02e-3 * (1 - total), 1.02e-3 * (1 + total)])
+    assert student_t975(2) == pytest.approx(4.303, abs=1e-3)
+    sampling = 4.303 * sem / 1.02e-3  # the 95 % t-interval of the mean, 2 degrees of freedom
+    assert out["sampling_relative"] == pytest.approx(sampling, rel=1e-4)
+    total = math.sqrt(sampling**2 + 0.03**2)
+    assert out["uncertainty"]["relative"] == pytest.approx(total, rel=1e-4)
+    assert out["uncertainty"]["sampling_relative"] == out["sampling_relative"]
+    assert out["uncertainty"]["grid_relative"] == pytest.approx(0.03)
+    assert out["k_band_m_s"] == pytest.approx([1.02e-3 * (1 - total), 1.02e-3 * (1 + total)], rel=1e-4)
     one_level = samples_summary([dict(p, k_band_m_s=None) for p in per])
-    assert one_level["uncertainty"]["relative"] == pytest.approx(sem / 1.02e-3)
-    assert "no discretisation" in one_level["uncertainty"]["holds"][1]
+    assert one_level["uncertainty"]["relative"] == pytest.approx(sampling, rel=1e-4)
+    assert "no grid part" in one_level["uncertainty"]["holds"][1]
+
+
+def test_sampling_band_covers_the_true_mean_95_percent_of_the_time():
+    """Synthetic sands whose answer is known: packings' k drawn around a true k (6 % scatter, as the default
+    sand's), each with a ±3 % grid band and a grid error drawn inside it; the combined band of the mean holds
+    the true k in about 95 % of the sets for 3 and for 8 packings (a 1-σ band would hold it in ~60 %)."""
+    from warp_lbmdem.ladder import samples_summary
+
+    rng = np.random.default_rng(7)
+    k_true = 5.8e-3
+    for n in (3, 8):
+        hits = 0
+        trials = 2000
+        for _ in range(trials):
+            grid = rng.uniform(-0.03, 0.03) / 1.96 * 1.0  # one grid error for the sand's geometry
+            k = k_true * (1.0 + rng.normal(0.0, 0.06, n)) * (1.0 + grid)
+            per = [{"seed": i, "k_m_s": float(x), "porosity": 0.4, "k_band_m_s": [0.97 * x, 1.03 * x]}
+                   for i, x in enumerate(k)]
+            lo, hi = samples_summary(per)["k_band_m_s"]
+            hits += lo <= k_true <= hi
+        assert 0.94 <= hits / trials <= 0.995, (n, hits / trials)
+
+
+def test_first_ladder_ratio_takes_every_packing_to_the_limit():
+    """run.sample_resolutions = "first": the other packings' coarsest level times the first ladder's ratio."""
+    from warp_lbmdem.ladder import _sample_k, samples_summary
+
+    levels = [{"cells_per_diameter": 8, "k_m_s": 6.0e-3}, {"cells_per_diameter": 10, "k_m_s": 5.9e-3},
+              {"cells_per_diameter": 12, "k_m_s": 5.85e-3}]
+    per = [{"seed": 0, "k_run_m_s": 5.7e-3, "porosity": 0.40, "k_band_m_s": [5.1e-3, 6.3e-3], "levels": levels},
+           {"seed": 1, "k_run_m_s": 6.3e-3, "porosity": 0.41, "k_band_m_s": None, "levels": None},
+           {"seed": 2, "k_run_m_s": 5.4e-3, "porosity": 0.39, "k_band_m_s": None, "levels": None}]
+    out = _sample_k(per, 8)
+    ratio = 5.7e-3 / 6.0e-3
+    assert [p["k_m_s"] for p in out] == pytest.approx([5.7e-3, ratio * 6.3e-3, ratio * 5.4e-3])
+    assert out[1]["k_level_m_s"] == 6.3e-3 and out[1]["grid_ratio"] == pytest.approx(ratio)
+    assert "levels" not in out[0] and "k_run_m_s" not in out[2]
+    s = samples_summary(out)
+    assert s["discretisation_relative"] == pytest.approx(0.6e-3 / 5.7e-3)  # the first ladder's band alone
+    assert "first packing's ladder band" in s["uncertainty"]["holds"][1]
+    assert [p["k_m_s"] for p in _sample_k(per)] == [5.7e-3, 6.3e-3, 5.4e-3]  # "each": every sample's own k
+
+
+def test_single_runs_the_first_seeds_packing_at_one_level():
+    from warp_lbmdem.commands import single_scene
+    from warp_lbmdem.scene import load_scene
+
+    sc = load_scene("default", overrides=["particles.seeds=[3, 1]", "particles.seeds_deposition_s=[0.2, 0.3]",
+                                          "run.sample_resolutions=first"])
+    one = single_scene(sc)
+    assert one.run.resolutions is None and one.particles.seeds is None and one.particles.seed == 3
+    assert one.particles.deposition_s == 0.2 and one.run.sample_resolutions == "each"
+
+
+@pytest.mark.parametrize("over,needle", [
+    (["particles.seeds_deposition_s=[0.3]"], "particles.seeds_deposition_s"),
+    (["particles.seeds=[0, 1]", "particles.seeds_deposition_s=[0.3]"], "particles.seeds_deposition_s"),
+    (["particles.seeds=[0, 1]", "particles.seeds_deposition_s=[0.3, 1.5]"], "particles.seeds_deposition_s"),
+    (["run.sample_resolutions=first", "run.resolutions=[8, 10, 12]"], "run.sample_resolutions"),
+    (["particles.seeds=[0, 1]", "run.sample_resolutions=first", "run.resolutions=[]"], "run.resolutions"),
+])
+def test_sample_keys_checked(over, needle):
+    from warp_lbmdem.errors import SceneError
+    from warp_lbmdem.scene import load_scene
+
+    with pytest.raises(SceneError, match=needle.replace(".", r"\.")):
+        load_scene("permeability_n039", overrides=over)
 
 
 @pytest.mark.parametrize("over", [["particles.seeds=[0]"], ["particles.seeds=[1, 1]"],

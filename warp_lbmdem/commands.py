@@ -26,8 +26,8 @@ def _run(args, comm):
     if getattr(args, "memory_limit_gb", None) is not None:
         overrides["run.memory_limit_gb"] = args.memory_limit_gb
     scene = load_scene(args.scene or "default", overrides=overrides)
-    if args.single and scene.run.resolutions is not None:
-        scene = scene.with_overrides({"run.resolutions": None})
+    if args.single:  # one level of one packing (the first seed's, with its calibration)
+        scene = single_scene(scene)
     if args.converge and scene.run.resolutions is None:
         from .ladder import default_resolutions
 
@@ -51,6 +51,16 @@ def _run(args, comm):
         return _run_scene_kind(args, scene, out, comm)
     finally:
         remove_scratch(comm, out)
+
+
+def single_scene(scene):
+    """``--single``: the scene's one level (domain.cells_per_diameter) on one packing, the first of
+    particles.seeds (with its particles.seeds_deposition_s) when several are set."""
+    if scene.particles.seeds is not None:
+        from .ladder import sample_scene
+
+        scene = sample_scene(scene, 0)
+    return scene.with_overrides({"run.resolutions": None})
 
 
 def _check_generated_bed(scene):

@@ -453,6 +453,19 @@ def single_level_line(results):
 
 
 # ---------------------------------------------------------------------------- several samples
+def sample_scene(scene, i, level=None):
+    """The scene of the i-th of particles.seeds: that seed (with its particles.seeds_deposition_s), one
+    packing; ``level``: at that one resolution (domain.cells_per_diameter) instead of the ladder."""
+    p = scene.particles
+    ov = {"particles.seed": int(p.seeds[i]), "particles.seeds": None, "particles.seeds_deposition_s": None,
+          "run.sample_resolutions": "each"}
+    if p.seeds_deposition_s is not None:
+        ov["particles.deposition_s"] = float(p.seeds_deposition_s[i])
+    if level is not None:
+        ov.update({"run.resolutions": None, "domain.cells_per_diameter": int(level)})
+    return scene.with_overrides(ov)
+
+
 def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, progress=True, log=None, lock=True):
     """``particles.seeds``: one packing per seed, each run (a ladder with run.resolutions) into
     ``samples/seed_S/``; the run folder's results.json reports the mean k over the samples, their
@@ -472,7 +485,7 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
         folder.on_interrupt = lambda e: interrupt_note(e, folder, _samples_phrase(seeds, out_dir, state["i"], e))
     with folder:
         t0 = time.perf_counter()
-        first = scene.with_overrides({"particles.seed": int(seeds[0]), "particles.seeds": None})
+        first = sample_scene(scene, 0)
         if first.run.resolutions is not None:
             check_ladder(first)
             key, _, unit = level_key(first)
@@ -491,31 +504,41 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
 
         per = []
         last = None
+        first_only = scene.run.sample_resolutions == "first"
+        n0 = min(scene.run.resolutions) if first_only else None
         for i, seed in enumerate(seeds):
             state["i"] = i
             sub = Path(out_dir) / "samples" / f"seed_{int(seed)}"
-            # (the first seed's calibration, particles.deposition_s, is tried first for every seed)
-            sc = scene.with_overrides({"particles.seed": int(seed), "particles.seeds": None})
-            log(f"sample {i + 1}/{len(seeds)}: particles.seed = {seed}")
+            # (the first seed's calibration, particles.deposition_s, is tried first for every seed, unless
+            # particles.seeds_deposition_s gives each seed its own)
+            # (with run.sample_resolutions = "first": the coarsest level only, taken to the limit by the first
+            # ladder's ratio)
+            sc = sample_scene(scene, i, level=n0 if first_only and i > 0 else None)
+            log(f"sample {i + 1}/{len(seeds)}: particles.seed = {seed}"
+                + (f" ({n0} cells/d50, the first packing's grid ratio)" if first_only and i > 0 else ""))
             d = lead_value(json.loads((sub / "results.json").read_text()) if resume and (sub / "results.json").exists()
                            and not RunFolder.is_incomplete(sub) else None)
             if d is not None:
                 check_finished_run(sub, sc, d.get("scene_resolved"))
-                per.append({"seed": int(seed), "k_m_s": float(d["k_m_s"]), "porosity": float(d["porosity"]),
-                            "k_band_m_s": d.get("k_band_m_s"), "kept_from_earlier_run": True})
+                lad = (d.get("extra") or {}).get("ladder")
+                per.append({"seed": int(seed), "k_run_m_s": float(d["k_m_s"]), "porosity": float(d["porosity"]),
+                            "k_band_m_s": d.get("k_band_m_s"), "kept_from_earlier_run": True,
+                            "levels": lad["levels"] if lad else None})
                 continue
             again = lead_value(resume and RunFolder.is_incomplete(sub))
             if sc.run.resolutions is not None:
                 res, _ = run_ladder(sc, sub, device=device, resume=again, overwrite=overwrite, progress=progress, log=log,
                                     on_start=begin, lock=False)
                 band = res.extra["ladder"]["k_band_m_s"]
+                levels = res.extra["ladder"]["levels"]
             else:
                 res, _ = run_scene(sc, sub, device=device, resume=again, overwrite=overwrite, progress=progress, log=log,
                                    on_start=begin, lock=False)
-                band = None
-            per.append({"seed": int(seed), "k_m_s": float(res.k_m_s), "porosity": float(res.porosity),
-                        "k_band_m_s": band, "kept_from_earlier_run": False})
+                band = levels = None
+            per.append({"seed": int(seed), "k_run_m_s": float(res.k_m_s), "porosity": float(res.porosity),
+                        "k_band_m_s": band, "kept_from_earlier_run": False, "levels": levels})
             last = res
+        per = _sample_k(per, n0)
         begin()  # (every sample kept: the folder starts here)
         summary = samples_summary(per)
         if last is None:
@@ -553,37 +576,81 @@ def _samples_phrase(seeds, out_dir, i, exc):
     return kept + how + (f", then seed {_joined(rest)}" if rest else "")
 
 
+def _sample_k(per, n0=None):
+    """Each sample's k: its own (a ladder's extrapolated k, or its one level's); with ``n0`` (the first
+    sample alone ran the ladder) every other sample's level at n0 cells/d50 times the first ladder's ratio
+    of extrapolated k to its level at n0."""
+    out = []
+    ratio = None
+    if n0 is not None:
+        first = per[0]
+        k_n0 = next(float(r["k_m_s"]) for r in first["levels"] if int(r.get("cells_per_diameter", -1)) == int(n0))
+        ratio = first["k_run_m_s"] / k_n0
+    for i, p in enumerate(per):
+        q = {k: v for k, v in p.items() if k != "levels"}
+        if ratio is not None and i > 0:
+            q.update(k_m_s=ratio * p["k_run_m_s"], k_level_m_s=p["k_run_m_s"], level_cells_per_diameter=int(n0),
+                     grid_ratio=ratio)
+        else:
+            q["k_m_s"] = p["k_run_m_s"]
+        del q["k_run_m_s"]
+        out.append(q)
+    return out
+
+
+# two-sided 95 % quantiles of Student's t for 1..30 degrees of freedom
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
+         2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
+
+
+def student_t975(dof: int) -> float:
+    """The two-sided 95 % quantile of Student's t with ``dof`` degrees of freedom (beyond 30: the
+    Cornish–Fisher expansion about the normal quantile, within 1e-4)."""
+    if dof < 1:
+        return float("nan")
+    if dof <= len(_T975):
+        return _T975[dof - 1]
+    z = 1.959964
+    return z + (z**3 + z) / (4 * dof) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * dof**2)
+
+
 def samples_summary(per):
-    """Mean k over the samples, the scatter (standard deviation, standard error of the mean), the mean
-    relative discretisation half-width of their bands (if any), and the band of the mean: the two
-    added in quadrature (independent sources)."""
+    """The sand's k from several packings: their mean; the sampling part of the band, the 95 % t-interval
+    of the mean (t(0.975, n−1) s / √n); the grid part, the mean relative half-width of the samples' ladder
+    bands (GCI, or its data-range floor; with run.sample_resolutions = "first" the first ladder's, which
+    every sample's k takes through the grid ratio); the band their sum in quadrature (independent sources,
+    both at about 95 %)."""
     k = np.array([p["k_m_s"] for p in per], dtype=float)
     n = k.size
     mean = float(k.mean())
     std = float(k.std(ddof=1)) if n > 1 else float("nan")
     sem = std / math.sqrt(n)
+    sampling_rel = student_t975(n - 1) * sem / mean
     disc = [0.5 * (p["k_band_m_s"][1] - p["k_band_m_s"][0]) / p["k_m_s"] for p in per
             if p.get("k_band_m_s") and all(_finite(x) for x in p["k_band_m_s"])]
     # a sample whose ladder could not give a band: the band of the mean cannot be estimated either
     unestimated = [p for p in per if p.get("k_band_m_s") and not all(_finite(x) for x in p["k_band_m_s"])]
     disc_rel = float(np.mean(disc)) if disc and not unestimated else float("nan")
-    scatter_rel = sem / mean
-    total = math.sqrt(scatter_rel**2 + (disc_rel**2 if math.isfinite(disc_rel) else 0.0))
-    holds = ["sample-to-sample scatter: standard error of the mean over %d packings (1 σ)" % n]
+    total = math.sqrt(sampling_rel**2 + (disc_rel**2 if math.isfinite(disc_rel) else 0.0))
+    holds = [f"sampling: the 95 % t-interval of the mean over {n} packings (t = {student_t975(n - 1):.3g}, "
+             f"{n - 1} degrees of freedom)"]
     if unestimated:
         total = float("nan")
         holds.append(f"no band: the discretisation band of {len(unestimated)} sample ladder(s) cannot be estimated")
     elif math.isfinite(disc_rel):
-        holds.append("discretisation: the mean band half-width (GCI, or its data-range floor) of the samples' "
-                     "ladders, added in quadrature")
+        holds.append("grid: the " + ("first packing's ladder band (GCI, or its data-range floor), which the other "
+                                     "packings take through its grid ratio" if any("grid_ratio" in p for p in per)
+                                     else "mean band half-width (GCI, or its data-range floor) of the samples' "
+                                          "ladders") + ", added in quadrature")
     else:
-        holds.append("no discretisation error (one level a sample: run.resolutions measures it)")
+        holds.append("no grid part (one level a sample: run.resolutions measures it)")
     poro = np.array([p["porosity"] for p in per], dtype=float)
     return {"samples": per, "k_mean_m_s": mean, "k_std_m_s": std, "k_sem_m_s": sem,
-            "scatter_relative": std / mean, "discretisation_relative": disc_rel,
+            "scatter_relative": std / mean, "sampling_relative": sampling_rel, "discretisation_relative": disc_rel,
             "k_band_m_s": [mean * (1.0 - total), mean * (1.0 + total)],
             "porosity_mean": float(poro.mean()), "porosity_std": float(poro.std(ddof=1)) if n > 1 else float("nan"),
-            "uncertainty": {"relative": total, "holds": holds}}
+            "uncertainty": {"relative": total, "sampling_relative": sampling_rel, "grid_relative": disc_rel,
+                            "holds": holds}}
 
 
 def _finite(x) -> bool:
@@ -598,7 +665,8 @@ def samples_line(summary):
                 f"{summary['scatter_relative'] * 100:.1f} % between them), no uncertainty band: "
                 f"{summary['uncertainty']['holds'][-1]}")
     d = summary["discretisation_relative"]
-    dtext = f", discretisation ±{d * 100:.1f} %" if math.isfinite(d) else ", discretisation not measured"
+    dtext = f", grid ±{d * 100:.1f} %" if math.isfinite(d) else ", grid not measured"
     return (f"k = {summary['k_mean_m_s']:.4g} m/s ± {summary['uncertainty']['relative'] * 100:.1f} % "
-            f"[{lo:.4g}, {hi:.4g}] (mean of {n} packings: scatter {summary['scatter_relative'] * 100:.1f} % "
-            f"between them{dtext})")
+            f"[{lo:.4g}, {hi:.4g}] (the sand: mean of {n} packings; sampling "
+            f"±{summary['sampling_relative'] * 100:.1f} %{dtext}; scatter {summary['scatter_relative'] * 100:.1f} % "
+            f"between them)")

@@ -256,6 +256,7 @@ _FIELDS = [
     _bool("particles.rotation", True, "Integrate grain rotation."),
     _num("particles.seed", "int", 0, "Random seed of the packing generator.", ge=0),
     _num("particles.seeds", "int_list", None, "Several packings of the same grading (one per seed, each run as particles.seed would be, with the ladder if run.resolutions is set): the run reports the mean k over the samples with their scatter (standard deviation and the standard error of the mean) beside the discretisation band. Needs particles.source = \"generate\".", ge=0),
+    _num("particles.seeds_deposition_s", "float_list", None, "With particles.seeds: the porosity calibration (particles.deposition_s) of each seed's packing, one per seed in the same order (each sample's packing.npz holds it in parameters.deposition_s): every packing is then one deposition instead of a search.", ge=0, le=1),
     _num("particles.deposition_s", "float", None, "Where the porosity calibration of a generated packing starts: the deposition parameter s (0 frictionless, the densest bed; 1 the loosest) that an earlier calibration of the same grains found (a run folder's packing.npz holds it in parameters.deposition_s). One deposition when it still gives particles.porosity within 0.005; else the usual search. Without it the search takes 3 to 6 depositions.", ge=0, le=1),
     _num("particles.stiffness_scale", "float", 1.0, "DEM reduced-stiffness factor applied to E (larger DEM step, softer grains).", gt=0, le=1, interval=True),
     _num("particles.radius_m", "float", None, "Sphere radius (m) for single-sphere scenes (sphere_array, settling_sphere).", gt=0),
@@ -269,6 +270,7 @@ _FIELDS = [
     _num("flow.gradient_steps", "float_list", None, "Fluidization: hydraulic gradients applied one after the other (each run to steady state).", gt=0, le=50),
     _enum("flow.direction", ("forward", "backward"), "Flow towards +flow_axis (forward) or −flow_axis (backward); with flow_axis = z, forward is upward."),
     # [run]
+    _enum("run.sample_resolutions", ("each", "first"), "With particles.seeds and run.resolutions: \"each\" runs the ladder on every packing; \"first\" runs it on the first seed's packing only and every other packing at the ladder's coarsest level, each taken to the grid limit by the first packing's ratio of extrapolated to coarsest-level k (the grid's relative error is a property of the sand's geometry, not of one packing): the same sampling error for a fraction of the cost."),
     _num("run.resolutions", "int_list", None, "Resolution ladder of `lbmdem run` (permeability of frozen grains, sphere_array, image): cells per diameter of each level (4..64; for scene.kind = \"image\" image.cells_per_voxel of each level, 1..8), run coarse to fine on the same packing (each level starts from the coarser level's steady field); results.json then reports every level's k, the observed order, the Richardson-extrapolated k and the Grid Convergence Index of the finest level. Without it (or with --single, or from Python's Simulation) one level runs at domain.cells_per_diameter.", ge=1, le=64),
     _num("run.max_steps", "int", 20000, "Maximum fluid steps (per gradient step in fluidization).", ge=1),
     _num("run.min_steps", "int", 500, "Fluid steps before convergence may stop the run.", ge=0),
@@ -405,6 +407,7 @@ class ParticleParams:
     rotation: bool
     seed: int
     seeds: tuple | None
+    seeds_deposition_s: tuple | None
     deposition_s: float | None
     stiffness_scale: float
     radius_m: float | None
@@ -451,6 +454,7 @@ class FlowParams:
 
 @dataclass(frozen=True)
 class RunParams:
+    sample_resolutions: str
     resolutions: tuple | None
     max_steps: int
     min_steps: int
@@ -860,6 +864,13 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None, explicit=frozenset())
                              "or the tensor at one resolution (lbmdem run --single)")
 
     seeds = v["particles.seeds"]
+    sd = v["particles.seeds_deposition_s"]
+    if sd is not None and (seeds is None or len(sd) != len(seeds)):
+        raise SceneError(f"particles.seeds_deposition_s must hold one value in [0, 1] for each of particles.seeds "
+                         f"({'none set' if seeds is None else len(seeds)}), got {list(sd)}")
+    if v["run.sample_resolutions"] != "each" and (seeds is None or v["run.resolutions"] is None):
+        raise SceneError('run.sample_resolutions = "first" needs particles.seeds and run.resolutions (it runs the '
+                         "ladder on the first packing only)")
     if seeds is not None:
         if len(seeds) < 2 or len(set(seeds)) != len(seeds):
             raise SceneError(f"particles.seeds must be two or more different seeds (integers ≥ 0), got {list(seeds)}")
