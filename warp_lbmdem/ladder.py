@@ -555,9 +555,18 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
         payload["k_uncertainty"] = summary["uncertainty"]
         payload["scene_resolved"] = scene_to_dict(scene)
         folder.write_text("scene.toml", scene_to_toml(scene))
+        # the first packing's pictures and USD scene at the top, as a ladder shows its finest level's
+        first_dir = Path(out_dir) / "samples" / f"seed_{int(seeds[0])}"
+        for name in SAMPLE_SET_SHOWS:
+            if lead and (first_dir / name).is_file():
+                folder.write_bytes(name, (first_dir / name).read_bytes())
         folder.write_json("results.json", payload)
         folder.finish()
     return results, Path(out_dir)
+
+
+#: the files of the first packing a sample set's folder shows at its top
+SAMPLE_SET_SHOWS = ("scene.usda", "velocity_slice.png", "convergence.png", "resolution_ladder.png")
 
 
 def _samples_phrase(seeds, out_dir, i, exc):

@@ -768,6 +768,25 @@ def check_box(shape, precision="fp32", device=None, what="bench lbm --size", ran
     return dev_b + host_b
 
 
+def check_dem(n, device=None, what="bench dem --particles"):
+    """A DEM bed of ``n`` grains as `lbmdem bench dem` builds it (one model and state on the device, the
+    host arrays it is built from), checked against 90 % of the device's memory (and of the host's on
+    CUDA) before anything is allocated; SceneError naming ``what`` otherwise. Returns the bytes planned."""
+    n = int(n)
+    dev_b = _dem_bytes(n, 0, (128, 128, 128))
+    host_b = n * (3 * 8 * 4 + 8)  # positions, velocities and their float64 build copies, radii
+    total, alias, cuda = device_memory(device)
+    checks = [(dev_b + (0 if cuda else host_b), total, alias)]
+    if cuda:
+        checks.append((host_b, host_memory(), "the host"))
+    for need, have, where in checks:
+        if have and need > DEVICE_FRACTION * have:
+            fit = int(n * DEVICE_FRACTION * have / need)
+            raise SceneError(f"{what}: {n:,} grains need ~{_gib(need)} GiB on {where}, above {DEVICE_FRACTION:.0%} "
+                             f"of its {_gib(have)} GiB; about {fit:,} grains fit")
+    return dev_b + host_b
+
+
 def _limit(scene, total, alias, cuda):
     """(bytes or None, text): the memory a run may plan to use, and where the figure comes from."""
     user = scene.run.memory_limit_gb

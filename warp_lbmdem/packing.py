@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 import warnings
 from dataclasses import dataclass, field, replace
@@ -199,8 +200,17 @@ class Packing:
         return float(np.max(self.positions[:, 2] + self.radii) - self.box_lo[2])
 
     def save(self, path):
+        """Write the packing to ``path`` (.npz): to a temporary file beside it, then renamed, so a
+        crash never leaves a half-written packing."""
+        path = os.fspath(path)
+        tmp = f"{path}.{os.getpid()}.tmp"
+        with open(tmp, "wb") as fh:
+            self._savez(fh)
+        os.replace(tmp, path)
+
+    def _savez(self, fh):
         np.savez(
-            path,
+            fh,
             positions=self.positions,
             radii=self.radii,
             box_lo=self.box_lo,

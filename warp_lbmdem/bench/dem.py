@@ -47,8 +47,11 @@ def bench_dem(n_particles: int = 10_000, device=None, steps: int = 200, warmup: 
     Keys: particles, steps, device, dt, particle_steps_per_s, steps_per_s, time_per_step_s,
     contacts_per_particle, wall_contacts, rebuilds, time_per_step_split_s (neighbours,
     contacts, integrate), fraction_split."""
+    from ..memory_plan import check_dem
+
     wp.init()
     device = wp.get_device(device)
+    check_dem(n_particles, device)  # refused before anything is allocated
     radius, x, box_lo, box_hi = _bed(int(n_particles), seed)
     mat = Material(E=6.1e8, nu=0.4, mu=0.5, e=0.3, density=2650.0)
     model = ParticleModel(radius, mat, box_lo=box_lo, box_hi=box_hi, periodic=(True, True, True),
