@@ -39,7 +39,7 @@ def main(*folders):
         if (0.39, cpd) in k and (0.46, cpd) in k:
             print(f"ratio k(0.46)/k(0.39) at {cpd} cells/d50 = {k[0.46, cpd] / k[0.39, cpd]:.2f} (source study: 1.80)")
     # resolution: with three resolutions of one case, the observed order p of k = k_inf + a N^-p; with two,
-    # the Richardson estimate of k_inf for that order (or the default bed's 1.75, docs/accuracy.md §2)
+    # the Richardson estimate of k_inf for that order (or the default bed's 1.75, docs/accuracy.md §2.4)
     orders = {t: observed_order([(c, v) for (tt, c), v in sorted(k.items()) if tt == t][-3:])
               for t in EXPERIMENT if sum(tt == t for tt, _ in k) >= 3}
     p_all = next(iter(orders.values()), None)
