@@ -7,7 +7,7 @@ usage: python scripts/converge_study.py SCENE PACKING.npz BOUNDARIES CELLS [--to
 BOUNDARIES: comma list of fluid.solid_boundary values, "interpolated" optionally with ":RULE"
 (interpolated:cli, interpolated:linear, psm, bounce_back).  CELLS: comma list of cells per d50.
 PACKING.npz: a packing file (scripts/make_packing.py); when it does not exist, the scene's packing is
-made on the device and saved there first.  Runs stop early when --budget-s is spent (each line is
+made (on the CPU, as every generated bed) and saved there first.  Runs stop early when --budget-s is spent (each line is
 written as soon as its run ends).
 """
 
