@@ -315,3 +315,35 @@ def test_progress_names_the_level(tmp_path, capsys):
     assert rc == 0
     err = capsys.readouterr().err
     assert "level 1/2 (6 cells/d)" in err and "level 2/2 (8 cells/d)" in err, err[-2000:]
+
+
+def test_sample_set_with_the_ladder_on_the_first_packing_end_to_end(tmp_path, capsys):
+    """The default scene's path on coarse levels: three packings, each one deposition (their calibrations
+    given), the ladder on the first, the others at its coarsest level through its grid ratio; the top
+    results.json holds the sand's k, both parts of the band and no single packing's lattice figures."""
+    out = tmp_path / "s"
+    rc = main(["run", "default", "--quiet", "--out", str(out), "--set", "run.resolutions=[5, 6]",
+               "--set", "run.max_steps=800", "--set", "run.output_frames=0"])
+    assert rc == 0
+    line = capsys.readouterr().out
+    d = json.loads((out / "results.json").read_text())
+    s = d["extra"]["samples"]
+    first = json.loads((out / "samples" / "seed_0" / "results.json").read_text())
+    lad = first["extra"]["ladder"]
+    ratio = lad["k_extrapolated_m_s"] / next(r["k_m_s"] for r in lad["levels"] if r["cells_per_diameter"] == 5)
+    ks = [first["k_m_s"]]
+    for seed in (1, 2):
+        one = json.loads((out / "samples" / f"seed_{seed}" / "results.json").read_text())
+        assert one["scene_resolved"]["domain"]["cells_per_diameter"] == 5
+        ks.append(ratio * one["k_m_s"])
+        assert abs(one["porosity"] - 0.40) <= 0.005  # one deposition, at the target porosity
+    assert [p["k_m_s"] for p in s["samples"]] == pytest.approx(ks, rel=1e-12)
+    assert d["k_m_s"] == pytest.approx(np.mean(ks), rel=1e-12)
+    u = d["k_uncertainty"]
+    assert u["relative"] == pytest.approx(math.hypot(u["sampling_relative"], u["grid_relative"]))
+    assert u["grid_relative"] == pytest.approx(0.5 * (lad["k_band_m_s"][1] - lad["k_band_m_s"][0]) / first["k_m_s"])
+    for key in ("steps", "hydraulic_gradient", "discharge_velocity_m_s", "history"):
+        assert key not in d
+    assert d["device_name"] and d["warp_version"]
+    assert "mean of 3 packings" in line and "sampling ±" in line and "grid ±" in line
+    assert (out / "resolution_ladder.png").is_file()  # the first packing's pictures at the top

@@ -523,7 +523,7 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
                 lad = (d.get("extra") or {}).get("ladder")
                 per.append({"seed": int(seed), "k_run_m_s": float(d["k_m_s"]), "porosity": float(d["porosity"]),
                             "k_band_m_s": d.get("k_band_m_s"), "kept_from_earlier_run": True,
-                            "levels": lad["levels"] if lad else None})
+                            "levels": lad["levels"] if lad else None, "converged": bool(d.get("converged", True))})
                 continue
             again = lead_value(resume and RunFolder.is_incomplete(sub))
             if sc.run.resolutions is not None:
@@ -536,7 +536,8 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
                                    on_start=begin, lock=False)
                 band = levels = None
             per.append({"seed": int(seed), "k_run_m_s": float(res.k_m_s), "porosity": float(res.porosity),
-                        "k_band_m_s": band, "kept_from_earlier_run": False, "levels": levels})
+                        "k_band_m_s": band, "kept_from_earlier_run": False, "levels": levels,
+                        "converged": bool(res.converged)})
             last = res
         per = _sample_k(per, n0)
         begin()  # (every sample kept: the folder starts here)
@@ -551,9 +552,18 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
         results.extra["samples"] = summary
         results.wall_time_s = time.perf_counter() - t0
         payload = results.as_dict()
+        # one packing's lattice measurements would read as the sand's: they stay in samples/seed_S/
+        for key in SAMPLE_SET_DROPS:
+            payload.pop(key, None)
+        payload["converged"] = all(bool(p.get("converged", True)) for p in per)
         payload["k_band_m_s"] = summary["k_band_m_s"]
         payload["k_uncertainty"] = summary["uncertainty"]
         payload["scene_resolved"] = scene_to_dict(scene)
+        payload["samples_folder"] = "samples"
+        import warp as wp
+
+        payload["warp_version"] = wp.__version__
+        payload["device_name"] = wp.get_device(results.device).name
         folder.write_text("scene.toml", scene_to_toml(scene))
         # the first packing's pictures and USD scene at the top, as a ladder shows its finest level's
         first_dir = Path(out_dir) / "samples" / f"seed_{int(seeds[0])}"
@@ -564,6 +574,10 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
         folder.finish()
     return results, Path(out_dir)
 
+
+#: the keys of one run that a sample set's results.json leaves out (each sample's results.json has them)
+SAMPLE_SET_DROPS = ("steps", "hydraulic_gradient", "discharge_velocity_m_s", "pressure_drop_pa", "reynolds", "mach",
+                    "carman_kozeny_k_m_s", "history", "units", "counters", "levels_folder")
 
 #: the files of the first packing a sample set's folder shows at its top
 SAMPLE_SET_SHOWS = ("scene.usda", "velocity_slice.png", "convergence.png", "resolution_ladder.png")
