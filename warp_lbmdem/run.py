@@ -568,6 +568,9 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
         else:
             results = sim.run(progress=bar, on_check=on_check)
         if bar is not None:
+            if results.converged and bar.n < bar.total:  # converged before run.max_steps: the bar ends full
+                bar.total = bar.n
+                bar.refresh()
             bar.close()
         segment = time.perf_counter() - t0
         results.wall_time_s = prior_wall + segment  # over all segments, as if the run had not stopped
