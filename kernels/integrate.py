@@ -19,11 +19,6 @@ import warp as wp
 
 
 @wp.kernel
-def clear_vec3(a: wp.array(dtype=wp.vec3)):
-    a[wp.tid()] = wp.vec3(0.0, 0.0, 0.0)
-
-
-@wp.kernel
 def integrate_particles(
     positions_in: wp.array(dtype=wp.vec3),
     velocities_in: wp.array(dtype=wp.vec3),

@@ -273,8 +273,3 @@ def _scale_kernel(src: wp.array(dtype=wp.vec3), s: float, dst: wp.array(dtype=wp
 
 def _scale_into(src, s, dst):
     wp.launch(_scale_kernel, dim=dst.shape[0], inputs=[src, float(s)], outputs=[dst], device=dst.device)
-
-
-def sphere_volume_on_lattice(psm: PsmLattice):
-    """Σ ε (cells) — the voxelised solid volume in lattice units."""
-    return float(np.sum(psm.solid_fraction(), dtype=np.float64))

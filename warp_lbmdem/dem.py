@@ -86,27 +86,6 @@ class Material:
     def G(self) -> float:
         return self.E / (2.0 * (1.0 + self.nu))
 
-    @classmethod
-    def from_csv(cls, path, **overrides) -> "Material":
-        """Read the reference materials table (parameter,value,unit), e.g. shared/reference/materials.csv."""
-        values = {}
-        with open(path) as fh:
-            for line in fh:
-                line = line.strip()
-                if not line or line.startswith("#") or line.startswith("parameter"):
-                    continue
-                key, val = line.split(",")[:2]
-                values[key] = float(val)
-        kw = dict(
-            E=values.get("youngs_modulus", cls.E),
-            nu=values.get("poisson_ratio", cls.nu),
-            mu=values.get("friction_coefficient", cls.mu),
-            e=values.get("restitution_coefficient", cls.e),
-            density=values.get("specific_gravity", cls.density / 1000.0) * 1000.0,
-        )
-        kw.update(overrides)
-        return cls(**kw)
-
 
 def liggghts_beta(e: float) -> float:
     """beta = ln e / sqrt(ln^2 e + pi^2) (0 for e = 1): the SPEC / LIGGGHTS formula."""
@@ -249,11 +228,6 @@ class Wall:
             _check_range("wall.e", float(self.e), 0.0, 1.0, lo_open=True)
         if self.mu is not None:
             _check_range("wall.mu", float(self.mu), 0.0, None)
-
-    @property
-    def is_rigid(self) -> bool:
-        """True for ``rigid=True`` or a material with E = inf."""
-        return bool(self.rigid) or (self.material is not None and math.isinf(self.material.E))
 
     def contact_material(self, grain: Material, own: bool = True) -> Material:
         """The material this wall presents to ``grain``: its stiffness, e, mu and mu_r as the contact
@@ -439,11 +413,6 @@ class ParticleModel:
             self._wall_moduli.append((we, wg))
         self.wall_params = wp.array(wall_params, dtype=kc.ContactParams, device=self.device)
         return old
-
-    def set_wall_velocity(self, index: int, velocity):
-        v = self.wall_velocities.numpy()
-        v[index] = np.asarray(velocity, np.float32)
-        self.wall_velocities.assign(v)
 
     # -- time step -----------------------------------------------------------------
     def rayleigh_time_step(self) -> float:

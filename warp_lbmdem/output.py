@@ -620,9 +620,6 @@ class RunFolder:
     def write_bytes(self, name: str, data: bytes) -> Path:
         return atomic_write_bytes(self.file(name), data)
 
-    def save_npz(self, name: str, **arrays) -> Path:
-        return atomic_save_npz(self.file(name), **arrays)
-
     def save_checkpoint(self, step: int, arrays: Mapping, meta: Mapping | None = None, keep: int = 2) -> Path:
         """Write a checkpoint for ``step`` and keep only the newest ``keep`` (0 = all)."""
         p = save_checkpoint(self.checkpoint_path(step), step, arrays, meta or {})
