@@ -14,27 +14,26 @@ import warp as wp
 
 from warp_lbmdem.validation import cases_coupling as cc
 
-DEVICE = "cpu" if not wp.is_cuda_available() else None
 
 
 # --- 1. solid fraction -------------------------------------------------------------------
 @pytest.mark.parametrize("subsamples", [3, 4])
-def test_solid_volume_10_cells_per_diameter(subsamples):
+def test_solid_volume_10_cells_per_diameter(subsamples, device):
     # Σ ε Δx³ = (4/3) π a³ within 0.5 % for 16 random sub-cell offsets of the centre.
     # Measured max |error| (16 offsets): 2 subsamples/axis 0.32 %, 3: 0.25 %, 4 (default): 0.11 %.
-    r = cc.solid_fraction_volume(cells_per_diameter=10, subsamples=subsamples, n_offsets=16, device=DEVICE)
+    r = cc.solid_fraction_volume(cells_per_diameter=10, subsamples=subsamples, n_offsets=16, device=device)
     print(f"subsamples {subsamples}: max |ΔV/V| = {r['max_abs_error']:.2e}")
     assert r["max_abs_error"] < 0.005, r["errors"]
 
 
 @pytest.mark.parametrize("where", ["corner", "centre"])
 @pytest.mark.parametrize("subsamples", [3, 4])
-def test_solid_fraction_mirror_and_axis_symmetry(where, subsamples):
+def test_solid_fraction_mirror_and_axis_symmetry(where, subsamples, device):
     # a sphere centred on a cell corner / a cell centre: ε is invariant under the three mirror
     # planes through the centre and under axis permutations (sample points are symmetric in a cell).
     # a = 4.97, not 5: with a = 5 and an odd count some sample points lie exactly on the sphere and
     # float rounding of their coordinates breaks the tie differently on the two sides (1/27 of a cell)
-    r = cc.solid_fraction_symmetry(radius=4.97, where=where, subsamples=subsamples, device=DEVICE)
+    r = cc.solid_fraction_symmetry(radius=4.97, where=where, subsamples=subsamples, device=device)
     assert r["mirror"] < 1e-6
     assert r["permutation"] < 1e-6
     # at these symmetric centres the sub-sample points line up with the sphere's symmetry planes,
@@ -45,10 +44,10 @@ def test_solid_fraction_mirror_and_axis_symmetry(where, subsamples):
         assert abs(r["volume_error"]) < 0.005
 
 
-def test_solid_fraction_two_spheres_sharing_cells():
+def test_solid_fraction_two_spheres_sharing_cells(device):
     # two slightly overlapping spheres (gap −0.6 cells) share cells: each particle's own Σ ε
     # equals that of the same sphere voxelised alone, and the cell field is min(Σ_p ε_p, 1)
-    r = cc.solid_fraction_pair(radius=5.0, gap=-0.6, device=DEVICE)
+    r = cc.solid_fraction_pair(radius=5.0, gap=-0.6, device=device)
     assert r["shared_cells"] > 0
     assert r["max_particle_diff"] < 1e-4 * r["alone"].max()
     assert r["field_diff"] < 1e-6
@@ -56,9 +55,9 @@ def test_solid_fraction_two_spheres_sharing_cells():
     assert np.all(np.abs(r["per_particle"] / exact - 1.0) < 0.005)
 
 
-def test_solid_fraction_periodic_wrap():
+def test_solid_fraction_periodic_wrap(device):
     # a sphere crossing all three periodic faces: same total and the same field (rolled) as in the interior
-    r = cc.solid_fraction_periodic_wrap(radius=5.0, device=DEVICE)
+    r = cc.solid_fraction_periodic_wrap(radius=5.0, device=device)
     assert r["rel_diff"] < 1e-6
     assert r["field_diff"] < 1e-6
     assert abs(r["per_particle"] / r["total_inside"] - 1.0) < 1e-6
@@ -71,7 +70,7 @@ def test_zick_homsy_table_read_from_reference():
     assert len(t) >= 7
 
 
-def test_sc_array_zick_homsy_16_and_8_cells():
+def test_sc_array_zick_homsy_16_and_8_cells(device):
     # TRT, psm_omega='particle', τ = 1.  Measured at fc7127c: 16 cells/d −0.8 %, −1.2 %, −2.8 % (φ = 0.125,
     # 0.216, 0.343; ~8 s); 8 cells/d −4.8 %, −8.1 %, −15.1 %.  After 2925ffa (interior cells at
     # equilibrium): 16 cells/d −3.1 %, −5.0 %, −7.5 %; 8 cells/d −9.1 %, −13.1 %, −27.9 % (fails the 3 %).
@@ -80,8 +79,8 @@ def test_sc_array_zick_homsy_16_and_8_cells():
     # was within 0.4–1.2 % with the Omega swap; with bounce-back nodes and link momentum it was −4.3, −2.6,
     # −0.1 %: links from cells with an entry but no slot of ε > 0 into the core lost their momentum.
     # Since they give the core's grain a slot: +0.40, −0.15, +1.19 % (docs/accuracy.md §1).
-    r16 = cc.sc_array_zick_homsy(16, device=DEVICE)
-    r8 = cc.sc_array_zick_homsy(8, device=DEVICE)
+    r16 = cc.sc_array_zick_homsy(16, device=device)
+    r8 = cc.sc_array_zick_homsy(8, device=device)
     for a, b in zip(r16["rows"], r8["rows"]):
         print(f"phi {a['phi']}: K/K_ZH - 1 = {a['error']:+.4f} (16 cells/d), {b['error']:+.4f} (8 cells/d); "
               f"K_force/K - 1 = {a['force_vs_flux']:+.4f}")
@@ -91,12 +90,12 @@ def test_sc_array_zick_homsy_16_and_8_cells():
 
 
 # --- 3. moving spheres ---------------------------------------------------------------------
-def test_dragged_sphere_drag_opposes_motion_stokes_hasimoto():
+def test_dragged_sphere_drag_opposes_motion_stokes_hasimoto(device):
     # sphere a = 4 dragged at U = 0.004 (Re = 0.19) through a 32³ periodic box, re-voxelised each
     # step; a body force on the fluid returns the momentum the sphere gave it (mean pressure gradient),
     # so the flow is steady in the sphere frame.  Reference: 6πμa U(1−φ) K_Hasimoto(φ), φ = 0.0082.
     # Measured: ratio 0.978 after 2000 steps (~9 s), unchanged at 4000/6000 steps.
-    r = cc.dragged_sphere(box=32, radius=4.0, u=(0.004, 0.0, 0.0), steps=2000, average=200, device=DEVICE)
+    r = cc.dragged_sphere(box=32, radius=4.0, u=(0.004, 0.0, 0.0), steps=2000, average=200, device=device)
     print(f"drag/reference = {r['ratio']:.4f}, steady drift {r['drift']:.2e}, step alternation {r['alternation']:.3f}")
     assert r["drag_along"] < 0.0  # against the motion
     assert np.linalg.norm(r["force"][1:]) < 1e-3 * abs(r["drag_along"])  # no lift for a symmetric case
@@ -105,20 +104,20 @@ def test_dragged_sphere_drag_opposes_motion_stokes_hasimoto():
     assert np.linalg.norm(r["fluid_mean_velocity"]) < 0.01 * 0.004
 
 
-def test_dragged_sphere_diagonal_direction():
+def test_dragged_sphere_diagonal_direction(device):
     # same along a diagonal direction (not a lattice axis): the drag is antiparallel to U
     u = np.array([0.003, -0.002, 0.001])
-    r = cc.dragged_sphere(box=24, radius=3.0, u=tuple(u), steps=1200, average=200, device=DEVICE)
+    r = cc.dragged_sphere(box=24, radius=3.0, u=tuple(u), steps=1200, average=200, device=device)
     cosang = float(r["force"] @ u) / (np.linalg.norm(r["force"]) * np.linalg.norm(u))
     print(f"cos(F, U) = {cosang:.5f}, ratio {r['ratio']:.4f}")
     assert cosang < -0.995
     assert abs(r["ratio"] - 1.0) < 0.15
 
 
-def test_spinning_sphere_torque_opposes_spin_rotlet():
+def test_spinning_sphere_torque_opposes_spin_rotlet(device):
     # sphere a = 4 spinning at Ω = 5e-4 about z in a 32³ periodic box: T = −8πμa³Ω (+O(φ) from images).
     # Measured ratio 0.981 (a = 3: 0.928, a = 5: 0.992), steady after 1000 steps (~4 s).
-    r = cc.spinning_sphere(box=32, radius=4.0, omega=(0.0, 0.0, 5e-4), steps=1000, average=200, device=DEVICE)
+    r = cc.spinning_sphere(box=32, radius=4.0, omega=(0.0, 0.0, 5e-4), steps=1000, average=200, device=device)
     print(f"torque/rotlet = {r['ratio']:.4f}, step alternation {r['alternation']:.2f}")
     assert r["torque_along"] < 0.0
     assert np.linalg.norm(r["torque"][:2]) < 1e-3 * abs(r["torque_along"])
@@ -128,14 +127,14 @@ def test_spinning_sphere_torque_opposes_spin_rotlet():
 
 # --- 4. momentum conservation --------------------------------------------------------------
 @pytest.mark.parametrize("precision,tol", [("fp64", 1e-6), ("fp32", 1e-5)])
-def test_momentum_fluid_plus_free_particle_conserved(precision, tol):
+def test_momentum_fluid_plus_free_particle_conserved(precision, tol, device):
     # closed periodic box, random initial fluid velocity, free sphere (ρ_s/ρ_f = 2.65) integrated with
     # the hydrodynamic force and re-voxelised each step; 500 steps.  P = Σ_fluid ρu (stored
     # post-collision populations, which already hold this step's exchange) + m v (after v += F/m).
     # Measured: fp64 drift 1.3e-8, fp32 6.6e-6 (round-off of the fp32 populations).
     # psm_omega='source': the default 'particle' variant is unstable with a free particle (see below).
     r = cc.momentum_exchange_conservation(box=16, radius=3.0, steps=500, precision=precision, psm_omega="source",
-                                          device=DEVICE)
+                                          device=device)
     print(f"{precision}: max |ΔP|/scale = {r['max_rel_drift']:.2e}, particle Δp/scale = "
           f"{r['particle_momentum_change']:.3f}, mass drift {r['mass_drift']:.1e}")
     assert r["particle_momentum_change"] > 0.05  # the exchange is not trivial
@@ -143,68 +142,68 @@ def test_momentum_fluid_plus_free_particle_conserved(precision, tol):
 
 
 @pytest.mark.parametrize("variant", ["source", "particle"])
-def test_momentum_and_mass_conserved_with_moving_bounce_back_interiors(variant):
+def test_momentum_and_mass_conserved_with_moving_bounce_back_interiors(variant, device):
     # particles.interior = "bounce_back" (the Simulation default for moving grains): cells wholly
     # inside the sphere are moving bounce-back nodes.  Link momentum 2 f + 6 w e.U_w, the fluid
     # a newly covered cell swallows and the placeholder a newly uncovered cell releases all go to
     # the grain, so fluid + particle keep their momentum; fluid + placeholders keep their mass.
     # Measured (fp64, 500 steps): drift 1.7e-9 (source) / 3.6e-9 (particle), mass 6e-15; stable.
     r = cc.momentum_exchange_conservation(box=16, radius=3.0, steps=500, precision="fp64", psm_omega=variant,
-                                          moving_solids=True, device=DEVICE)
+                                          moving_solids=True, device=device)
     assert r["particle_momentum_change"] > 0.05
     assert r["max_rel_drift"] < 1e-6
     assert r["mass_drift"] < 1e-12
     assert r["max_speed_ratio"] < 2.0
 
 
-def test_momentum_conserved_with_virtual_mass():
+def test_momentum_conserved_with_virtual_mass(device):
     # the scenes' virtual mass C_v = 1: (m + m_v) Δv = F + m_v Δv_prev.  Its terms telescope, so
     # fluid + m v + m_v Δv_last is constant (measured fp64 4.2e-9); without the in-flight term
     # m_v Δv_last the sum is off by up to ~1e-2 of the scale in the first steps' transient.
     r = cc.momentum_exchange_conservation(box=16, radius=3.0, steps=500, precision="fp64", psm_omega="particle",
-                                          moving_solids=True, device=DEVICE, virtual_mass=1.0)
+                                          moving_solids=True, device=device, virtual_mass=1.0)
     assert r["particle_momentum_change"] > 0.05
     assert r["max_rel_drift"] < 1e-6
     assert r["max_rel_drift_uncounted"] > 100 * r["max_rel_drift"]
     assert r["max_speed_ratio"] < 2.0
 
 
-def test_momentum_conserved_per_step_particle_variant():
+def test_momentum_conserved_per_step_particle_variant(device):
     # the 'particle' variant exchanges momentum conservatively too (checked over the first 15 steps,
     # before its instability has grown): fp64 drift ≲ 1e-8
     r = cc.momentum_exchange_conservation(box=16, radius=3.0, steps=15, precision="fp64", psm_omega="particle",
-                                          device=DEVICE)
+                                          device=device)
     assert r["max_rel_drift"] < 1e-6
 
 
-def test_free_particle_stable_default_variant():
+def test_free_particle_stable_default_variant(device):
     # before 2925ffa, psm_omega='particle' reflected the fluid inside covered cells about U_p every step
     # (j' = 2ρU_p − j): with a free grain, w' = −(1 + 2ρV/m) w, ×1e30 in 40 steps at ρ_s/ρ_f = 2.65.
     # Interior cells are now reset to equilibrium at U_p: the grain must stay bounded.
     r = cc.momentum_exchange_conservation(box=16, radius=3.0, steps=100, precision="fp64", psm_omega="particle",
-                                          device=DEVICE)
+                                          device=device)
     assert np.all(np.isfinite(r["speed_history"]))
     assert r["max_speed_ratio"] < 2.0
 
 
-def test_mass_conserved_source_variant():
+def test_mass_conserved_source_variant(device):
     # Ω_0 of the rest population, f_0^eq(U_p) − f_0^eq(U_f), is applied in the 'source' variant
     # (without it mass drifted by ~B w_0 1.5 ρ (U_p² − U_f²) per covered cell per step: 1.9e-6 over
     # 500 steps); now both variants conserve mass to round-off (measured 6e-15 in fp64).
     for variant in ("source", "particle"):
         r = cc.momentum_exchange_conservation(box=16, radius=3.0, steps=200, precision="fp64", psm_omega=variant,
-                                              device=DEVICE)
+                                              device=device)
         assert r["mass_drift"] < 1e-12, variant
 
 
 # --- 5. random array vs van der Hoef et al. (2005) ----------------------------------------
-def test_random_array_van_der_hoef_quick():
+def test_random_array_van_der_hoef_quick(device):
     # 108 equal spheres (hard-sphere Monte Carlo from FCC), φ = 0.45, 12 cells/d, 60³ box, within 10 %.
     # Monodisperse: the Sauter mean d32 = Σd³/Σd² is the diameter.  Measured +3.8 % (CPU).
     # (At 8 cells/d the same arrays give +18.7 %, +25.4 %, +21.5 % for seeds 0, 1, 2: PSM under-resolves
     # the narrow gaps and under-predicts the drag, as in the Zick & Homsy case; the interpolated
     # boundary gives −4.9 / +3.3 / −0.8 %: docs/accuracy.md §2.2b.)
-    r = cc.random_array_permeability(n_cells_fcc=3, solid_fraction=0.45, cells_per_diameter=12.0, device=DEVICE)
+    r = cc.random_array_permeability(n_cells_fcc=3, solid_fraction=0.45, cells_per_diameter=12.0, device=device)
     print(f"quick: K/K_vdH - 1 = {r['error']:+.4f} (φ {r['phi']:.4f}, d32 {r['d32']:.3f} cells, "
           f"{r['count']} grains, box {r['box']}, {r['steps']} steps, Re {r['re']:.3f}, {r['seconds']:.1f} s)")
     assert r["min_gap"] >= 0.0
@@ -214,20 +213,20 @@ def test_random_array_van_der_hoef_quick():
 
 
 @pytest.mark.slow
-def test_random_array_van_der_hoef_256_grains():
+def test_random_array_van_der_hoef_256_grains(device):
     # 256 spheres, φ = 0.45, 16 cells/d (107³ box): within 10 %.  Measured +6.5 % (600 steps, ~50 s);
     # the quick case's +3.8 % is unchanged in fp64 to tol 1e-8 (1200 steps): the spread is sample-to-sample
-    r = cc.random_array_permeability(n_cells_fcc=4, solid_fraction=0.45, cells_per_diameter=16.0, device=DEVICE)
+    r = cc.random_array_permeability(n_cells_fcc=4, solid_fraction=0.45, cells_per_diameter=16.0, device=device)
     print(f"slow: K/K_vdH - 1 = {r['error']:+.4f} ({r['count']} grains, box {r['box']}, {r['steps']} steps, "
           f"{r['seconds']:.1f} s)")
     assert abs(r["error"]) < 0.10
 
 
 @pytest.mark.slow
-def test_dragged_sphere_finer_within_5_percent():
+def test_dragged_sphere_finer_within_5_percent(device):
     # a = 6 in a 48³ box (φ = 0.0082 as in the quick test): drag within 5 % of Stokes × Hasimoto.
     # Measured ratio 0.992 (~23 s)
-    r = cc.dragged_sphere(box=48, radius=6.0, u=(0.003, 0.0, 0.0), steps=4000, average=400, device=DEVICE)
+    r = cc.dragged_sphere(box=48, radius=6.0, u=(0.003, 0.0, 0.0), steps=4000, average=400, device=device)
     print(f"slow drag/reference = {r['ratio']:.4f} ({r['seconds']:.0f} s)")
     assert r["drag_along"] < 0.0
     assert abs(r["ratio"] - 1.0) < 0.05
@@ -296,7 +295,7 @@ def test_force_reduction_matches_a_direct_sum():
 
 
 @pytest.mark.parametrize("kind", ["moving", "fixed"])
-def test_grain_touching_a_domain_wall_feels_no_force_from_the_wall(kind):
+def test_grain_touching_a_domain_wall_feels_no_force_from_the_wall(kind, device):
     """A grain at rest against a bounce-back wall of the domain, in fluid at rest: the wall's
     bounce-back is not the grain's, so the force is zero (the bug it guards against charged the
     wall's pressure, ~ρ0/3 a cell face, to the grain: -8 lattice units here)."""
@@ -307,7 +306,7 @@ def test_grain_touching_a_domain_wall_feels_no_force_from_the_wall(kind):
     forces = []
     for zc in (4.2, 8.0):  # touching the z = 0 wall (cells at z = 0 partially covered), and clear of it
         model, psm = cc.sphere_psm((16, 16, 16), [[8.0, 8.0, zc]], [4.0], periodic=(True, True, False),
-                                   device=DEVICE, **kw)
+                                   device=device, **kw)
         if kind == "fixed":
             model.set_solid(psm.solid_fraction() >= FULLY_COVERED)
         assert (psm.solid_fraction()[0] > 0).any() == (zc < 5)  # (z, y, x): the wall layer is covered
@@ -323,14 +322,14 @@ def test_grain_touching_a_domain_wall_feels_no_force_from_the_wall(kind):
         assert np.abs(f).max() < 1e-4, forces
 
 
-def test_grain_larger_than_the_lattice_was_built_for_is_an_error():
+def test_grain_larger_than_the_lattice_was_built_for_is_an_error(device):
     # the voxeliser's threads cover the bounding box of the largest grain the lattice was built
     # for; a larger grain would lose cells silently, so it is an error that names the radius
     from warp_lbmdem import LbmDemError
     from warp_lbmdem.coupling import PsmLattice
     from warp_lbmdem.lbm import FluidModel
 
-    model = FluidModel(shape=(16, 16, 16), psm=True, device=DEVICE)
+    model = FluidModel(shape=(16, 16, 16), psm=True, device=device)
     psm = PsmLattice(model, 1, dx=1.0, dt=1.0, max_radius_m=2.0)
     d = model.device
     z = wp.zeros(1, dtype=wp.vec3, device=d)
@@ -340,14 +339,14 @@ def test_grain_larger_than_the_lattice_was_built_for_is_an_error():
         psm.update(centre, z, z, wp.array([3.5], dtype=float, device=d))
 
 
-def test_partially_saturated_list_overflow_is_an_error():
+def test_partially_saturated_list_overflow_is_an_error(device):
     # a cell list too small for the grains is reported, not silently truncated (this check read
     # its flags through a view that its own reset cleared on the CPU, until 2026-12-15)
     from warp_lbmdem import LbmDemError
     from warp_lbmdem.coupling import PsmLattice
     from warp_lbmdem.lbm import FluidModel
 
-    model = FluidModel(shape=(16, 16, 16), psm=True, device=DEVICE)
+    model = FluidModel(shape=(16, 16, 16), psm=True, device=device)
     psm = PsmLattice(model, 1, dx=1.0, dt=1.0, max_radius_m=3.0, capacity=20)
     d = model.device
     z = wp.zeros(1, dtype=wp.vec3, device=d)
@@ -451,13 +450,13 @@ def test_fluid_cell_list_launch_matches_the_lattice_launch():
 
 
 # --- moving grains with Ladd's staircase surface (particles.surface = "bounce_back") ---------------
-def test_staircase_covers_the_cells_whose_centre_is_inside():
+def test_staircase_covers_the_cells_whose_centre_is_inside(device):
     # the centre rule: a cell is a moving bounce-back node exactly when its centre lies inside the sphere
     # (here one that crosses a periodic face), and every neighbour of such a node has an entry (its links'
     # momentum needs one)
     n, a = 14, 3.3
     c = np.array([0.6, 6.37, 7.81])  # within a radius of the x = 0 face: the sphere wraps
-    model, psm = cc.sphere_psm((n, n, n), [c], [a], surface="bounce_back", device=DEVICE)
+    model, psm = cc.sphere_psm((n, n, n), [c], [a], surface="bounce_back", device=device)
     flags = model.flags.numpy().reshape(n, n, n)  # (z, y, x)
     z, y, x = np.meshgrid(*(np.arange(n) + 0.5,) * 3, indexing="ij")
     d = np.stack([x - c[0], y - c[1], z - c[2]])
@@ -473,12 +472,12 @@ def test_staircase_covers_the_cells_whose_centre_is_inside():
                     assert listed[np.roll(inside, (dz, dy, dx), axis=(0, 1, 2))].all()
 
 
-def test_staircase_conserves_momentum_and_mass():
+def test_staircase_conserves_momentum_and_mass(device):
     # a free sphere in a closed periodic box with Ladd's staircase surface: the link momenta at the
     # midpoints, the fluid a covered cell swallows and the placeholder an uncovered cell releases all go
     # to the grain.  Measured (fp64, 300 steps, C_v = 1): drift 3.5e-9, mass 5e-15.
     r = cc.momentum_exchange_conservation(box=16, radius=3.0, steps=300, precision="fp64", psm_omega="particle",
-                                          moving_solids=True, virtual_mass=1.0, surface="bounce_back", device=DEVICE)
+                                          moving_solids=True, virtual_mass=1.0, surface="bounce_back", device=device)
     assert r["particle_momentum_change"] > 0.05
     assert r["max_rel_drift"] < 1e-6
     assert r["mass_drift"] < 1e-12
@@ -486,23 +485,23 @@ def test_staircase_conserves_momentum_and_mass():
 
 
 @pytest.mark.slow
-def test_staircase_dragged_sphere_stokes_hasimoto():
+def test_staircase_dragged_sphere_stokes_hasimoto(device):
     # a sphere (a = 4) dragged through a periodic box with the staircase surface: drag within 3 % of
     # Stokes × Hasimoto.  Measured +1.2 % (PSM: −3.1 %), 76 s on a 2-core CPU.
     r = cc.dragged_sphere(box=32, radius=4.0, u=(0.004, 0.0, 0.0), steps=2000, average=200, surface="bounce_back",
-                          device=DEVICE)
+                          device=device)
     assert r["drag_along"] < 0
     assert abs(r["ratio"] - 1.0) < 0.03
 
 
-def test_staircase_slot_zero_is_the_grain_holding_the_centre():
+def test_staircase_slot_zero_is_the_grain_holding_the_centre(device):
     # two overlapping spheres: each covered cell's slot 0 (whose velocity its moving walls take) is the
     # grain that holds the cell's centre deepest; in one of these cells the other grain has the larger ε
     # (the fraction rule's pick would fail there)
     n = 20
     c = np.array([[8.023, 10.118, 10.36], [5.705, 6.395, 10.677]])
     a = np.array([3.0, 2.9])
-    model, psm = cc.sphere_psm((n, n, n), c, a, surface="bounce_back", device=DEVICE)
+    model, psm = cc.sphere_psm((n, n, n), c, a, surface="bounce_back", device=device)
     flags = model.flags.numpy()
     idx = psm.arrays.psm_index.numpy()
     part = psm.arrays.psm_particle.numpy()

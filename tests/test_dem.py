@@ -19,12 +19,11 @@ from warp_lbmdem.errors import SceneError, StabilityError
 from warp_lbmdem.validation.cases_dem import hertz_theory, hertz_wall_impact, oblique_impact, restitution_wall, run_impact
 
 wp.config.quiet = True
-DEVICE = "cpu"
 NO_G = (0.0, 0.0, 0.0)
 
 
-def test_hertz_sphere_on_plane_elastic():
-    r = hertz_wall_impact(v=0.5, device=DEVICE)
+def test_hertz_sphere_on_plane_elastic(device):
+    r = hertz_wall_impact(v=0.5, device=device)
     assert r["force"] == pytest.approx(r["force_ref"], rel=0.01)
     assert r["overlap"] == pytest.approx(r["overlap_ref"], rel=0.01)
     assert r["duration"] == pytest.approx(r["duration_ref"], rel=0.01)
@@ -32,10 +31,10 @@ def test_hertz_sphere_on_plane_elastic():
     assert r["energy_ratio"] == pytest.approx(1.0, abs=0.005)
 
 
-def test_hertz_two_spheres_elastic():
+def test_hertz_two_spheres_elastic(device):
     mat = Material(E=5e7, nu=0.25, e=1.0, mu=0.3)
     r1, r2, v = 1.0e-3, 0.7e-3, 0.8
-    model = ParticleModel([r1, r2], mat, gravity=NO_G, device=DEVICE)
+    model = ParticleModel([r1, r2], mat, gravity=NO_G, device=device)
     m1, m2 = (float(x) for x in model.mass_np)
     e_star, _ = effective_moduli(mat, mat)
     d_th, f_th, t_th = hertz_theory(m1 * m2 / (m1 + m2), r1 * r2 / (r1 + r2), e_star, v)
@@ -55,14 +54,14 @@ def test_hertz_two_spheres_elastic():
 
 
 @pytest.mark.parametrize("e", [0.1, 0.3, 0.5, 0.9])
-def test_restitution(e):
-    assert restitution_wall(e, v=0.5, device=DEVICE)["ratio"] == pytest.approx(e, rel=0.02)
+def test_restitution(e, device):
+    assert restitution_wall(e, v=0.5, device=device)["ratio"] == pytest.approx(e, rel=0.02)
 
 
-def test_restitution_pair():
+def test_restitution_pair(device):
     mat = Material(E=1e7, nu=0.3, mu=0.5, e=0.3)
     r, v = 1e-3, 0.4
-    model = ParticleModel([r, r], mat, gravity=NO_G, device=DEVICE)
+    model = ParticleModel([r, r], mat, gravity=NO_G, device=device)
     m = float(model.mass_np[0])
     d_th, _, t_th = hertz_theory(m / 2, r / 2, effective_moduli(mat, mat)[0], v)
     state = model.state([[0, 0, 0], [2 * r + 0.2 * d_th, 0, 0]], velocities=[[v / 2, 0, 0], [-v / 2, 0, 0]])
@@ -72,8 +71,8 @@ def test_restitution_pair():
     assert (vel[1, 0] - vel[0, 0]) / v == pytest.approx(0.3, rel=0.02)
 
 
-def test_oblique_impact_gross_sliding():
-    r = oblique_impact(mu=0.3, e=0.5, vn=0.5, vt=2.0, device=DEVICE)
+def test_oblique_impact_gross_sliding(device):
+    r = oblique_impact(mu=0.3, e=0.5, vn=0.5, vt=2.0, device=device)
     assert r["vn_ratio"] == pytest.approx(0.5, rel=0.02)
     assert r["dvt"] == pytest.approx(r["dvt_ref"], rel=0.02)
     assert r["dvt"] == pytest.approx(r["dvt_ref_measured_e"], rel=0.005)  # Coulomb impulse with the measured e
@@ -85,11 +84,11 @@ def test_oblique_impact_gross_sliding():
     assert r["slip"] > 0.0
 
 
-def _pair_oblique(skin, rebuild_every_step=False, wipe_history=False):
+def _pair_oblique(skin, rebuild_every_step=False, wipe_history=False, *, device):
     """Two spheres, oblique impact in the sticking regime (history-dominated)."""
     mat = Material(E=1e7, nu=0.3, mu=0.9, e=0.95)
     r, vn, vt = 1e-3, 0.5, 0.05
-    model = ParticleModel([r, r], mat, gravity=NO_G, skin=skin, device=DEVICE)
+    model = ParticleModel([r, r], mat, gravity=NO_G, skin=skin, device=device)
     m = float(model.mass_np[0])
     d_th, _, t_th = hertz_theory(m / 2, r / 2, effective_moduli(mat, mat)[0], vn)
     state = model.state([[0, 0, 0], [2 * r + 0.2 * d_th, 0, 0]],
@@ -110,10 +109,10 @@ def _pair_oblique(skin, rebuild_every_step=False, wipe_history=False):
     return state, xi_max, sum(in_contact_builds), len(in_contact_builds)
 
 
-def test_contact_history_survives_rebuild():
-    ref, xi_ref, builds_ref, n_c = _pair_oblique(skin=1e-3)
-    reb, xi_reb, builds_reb, _ = _pair_oblique(skin=0.0, rebuild_every_step=True)
-    wiped, _, _, _ = _pair_oblique(skin=1e-3, wipe_history=True)
+def test_contact_history_survives_rebuild(device):
+    ref, xi_ref, builds_ref, n_c = _pair_oblique(skin=1e-3, device=device)
+    reb, xi_reb, builds_reb, _ = _pair_oblique(skin=0.0, rebuild_every_step=True, device=device)
+    wiped, _, _, _ = _pair_oblique(skin=1e-3, wipe_history=True, device=device)
     assert builds_ref == 0 and builds_reb == n_c > 50  # one rebuild per contact step
     assert xi_ref > 0.0 and xi_reb == pytest.approx(xi_ref, rel=1e-5)
     for name in ("velocity", "angular_velocity"):
@@ -127,12 +126,12 @@ def test_contact_history_survives_rebuild():
     assert np.all(ref.contacts.xi.numpy() == 0.0)
 
 
-def _slope(theta_deg, mu, mu_r, duration, r=0.01):
+def _slope(theta_deg, mu, mu_r, duration, r=0.01, *, device):
     th = math.radians(theta_deg)
     mat = Material(E=1e7, nu=0.3, mu=mu, e=0.3, mu_r=mu_r)
     g = 9.81
     n = (math.sin(th), 0.0, math.cos(th))  # plane through the origin, tilted about y; downhill = -x'
-    model = ParticleModel([r], mat, walls=[Wall((0, 0, 0), n)], gravity=(0, 0, -g), device=DEVICE)
+    model = ParticleModel([r], mat, walls=[Wall((0, 0, 0), n)], gravity=(0, 0, -g), device=device)
     m = float(model.mass_np[0])
     e_star = model._wall_moduli[0][0]
     d_static = (m * g * math.cos(th) / (4 / 3 * e_star * math.sqrt(r))) ** (2 / 3)
@@ -152,42 +151,42 @@ def _accel(s, dt):
     return np.polyfit(t[len(t) // 4:], s[len(s) // 4:], 2)[0] * 2
 
 
-def test_slope_at_rest_below_friction_and_rolling_angle():
+def test_slope_at_rest_below_friction_and_rolling_angle(device):
     # tan(10 deg) = 0.18 < mu = 0.5 and < mu_r = 0.3: neither slides nor rolls
-    s, dt, th, _ = _slope(10.0, mu=0.5, mu_r=0.3, duration=0.2)
+    s, dt, th, _ = _slope(10.0, mu=0.5, mu_r=0.3, duration=0.2, device=device)
     k = len(s) // 2
     assert abs(s[-1] - s[k]) < 1e-5 * 0.01  # no creep after settling
     assert abs(s[-1]) < 1e-3 * 0.01
     # the same slope without rolling resistance rolls away (the test can fail)
-    s2, dt2, _, _ = _slope(10.0, mu=0.5, mu_r=0.0, duration=0.05)
+    s2, dt2, _, _ = _slope(10.0, mu=0.5, mu_r=0.0, duration=0.05, device=device)
     assert s2[-1] > 100 * abs(s[-1])
 
 
-def test_slope_rolls_against_rolling_resistance():
+def test_slope_rolls_against_rolling_resistance(device):
     # tan(20 deg) = 0.36 > mu_r = 0.1: rolls without slip, a = g (sin - mu_r cos) / (1 + 2/5)
-    s, dt, th, _ = _slope(20.0, mu=0.5, mu_r=0.1, duration=0.1)
+    s, dt, th, _ = _slope(20.0, mu=0.5, mu_r=0.1, duration=0.1, device=device)
     assert _accel(s, dt) == pytest.approx(9.81 * (math.sin(th) - 0.1 * math.cos(th)) / 1.4, rel=0.03)
 
 
-def test_slope_rolls_without_slipping():
+def test_slope_rolls_without_slipping(device):
     # tan(20 deg) < 7/2 mu: rolls, a = 5/7 g sin(theta)
-    s, dt, th, _ = _slope(20.0, mu=0.5, mu_r=0.0, duration=0.1)
+    s, dt, th, _ = _slope(20.0, mu=0.5, mu_r=0.0, duration=0.1, device=device)
     assert _accel(s, dt) == pytest.approx(5.0 / 7.0 * 9.81 * math.sin(th), rel=0.03)
 
 
-def test_slope_slides_above_friction_angle():
+def test_slope_slides_above_friction_angle(device):
     mu = 0.2
     # tan(40 deg) = 0.84 > 7/2 mu = 0.7: slides while spinning up, a = g (sin - mu cos)
-    s, dt, th, _ = _slope(40.0, mu=mu, mu_r=0.0, duration=0.1)
+    s, dt, th, _ = _slope(40.0, mu=mu, mu_r=0.0, duration=0.1, device=device)
     assert _accel(s, dt) == pytest.approx(9.81 * (math.sin(th) - mu * math.cos(th)), rel=0.03)
 
 
-def _pair_forces(x0, x1, periodic, box=(0.0, 0.01)):
+def _pair_forces(x0, x1, periodic, box=(0.0, 0.01), *, device):
     mat = Material(E=1e7, nu=0.3, mu=0.5, e=0.5)
     r = 1e-3
     lo, hi = box
     model = ParticleModel([r, r], mat, gravity=NO_G, periodic=periodic, box_lo=(lo,) * 3, box_hi=(hi,) * 3,
-                          device=DEVICE)
+                          device=device)
     st = model.state([x0, x1], velocities=[[0.1, 0.05, 0.0], [-0.1, 0.0, 0.02]],
                      angular_velocities=[[0, 0, 10.0], [5.0, 0, 0]])
     solver = DEMSolver(model)
@@ -198,23 +197,23 @@ def _pair_forces(x0, x1, periodic, box=(0.0, 0.01)):
     return np.array(out), st
 
 
-def test_periodic_wrap_contact_equals_interior():
+def test_periodic_wrap_contact_equals_interior(device):
     d = 2e-3 - 2e-5  # small overlap
-    inner, _ = _pair_forces([0.005 - d / 2, 0.005, 0.005], [0.005 + d / 2, 0.005, 0.005], (False, False, False))
+    inner, _ = _pair_forces([0.005 - d / 2, 0.005, 0.005], [0.005 + d / 2, 0.005, 0.005], (False, False, False), device=device)
     # same pair straddling the x = 0 / x = L boundary
-    wrapped, st = _pair_forces([0.01 - d / 2, 0.005, 0.005], [d / 2, 0.005, 0.005], (True, False, False))
+    wrapped, st = _pair_forces([0.01 - d / 2, 0.005, 0.005], [d / 2, 0.005, 0.005], (True, False, False), device=device)
     assert np.abs(inner).max() > 0
     assert np.allclose(wrapped, inner, rtol=2e-3, atol=2e-3 * np.abs(inner).max())
     x = st.position.numpy()
     assert np.all((x[:, 0] >= 0.0) & (x[:, 0] < 0.01))
 
 
-def test_two_simulations_in_one_process_are_independent():
+def test_two_simulations_in_one_process_are_independent(device):
     d = 2e-3 - 2e-5
-    a, _ = _pair_forces([0.005 - d / 2, 0.005, 0.005], [0.005 + d / 2, 0.005, 0.005], (False, False, False))
+    a, _ = _pair_forces([0.005 - d / 2, 0.005, 0.005], [0.005 + d / 2, 0.005, 0.005], (False, False, False), device=device)
     mat = Material(E=1e7, nu=0.3, mu=0.5, e=0.5)
-    m1 = ParticleModel([1e-3, 1e-3], mat, gravity=NO_G, device=DEVICE)
-    m2 = ParticleModel([1e-3], Material(E=1e8), walls=[Wall()], gravity=(0, 0, -9.81), device=DEVICE)
+    m1 = ParticleModel([1e-3, 1e-3], mat, gravity=NO_G, device=device)
+    m2 = ParticleModel([1e-3], Material(E=1e8), walls=[Wall()], gravity=(0, 0, -9.81), device=device)
     s1 = m1.state([[0.005 - d / 2, 0.005, 0.005], [0.005 + d / 2, 0.005, 0.005]],
                   velocities=[[0.1, 0.05, 0.0], [-0.1, 0.0, 0.02]], angular_velocities=[[0, 0, 10.0], [5.0, 0, 0]])
     s2 = m2.state([[0, 0, 0.002]])
@@ -225,10 +224,10 @@ def test_two_simulations_in_one_process_are_independent():
         assert np.allclose(s1.force.numpy(), a[k])
 
 
-def test_neighbour_list_rebuilds_only_after_half_skin():
+def test_neighbour_list_rebuilds_only_after_half_skin(device):
     mat = Material(E=1e7, nu=0.3, e=0.5)
     r, skin, v = 1e-3, 2e-4, 0.2
-    model = ParticleModel([r, r], mat, gravity=NO_G, skin=skin, device=DEVICE)
+    model = ParticleModel([r, r], mat, gravity=NO_G, skin=skin, device=device)
     st = model.state([[0, 0, 0], [0.01, 0, 0]], velocities=[[v, 0, 0], [0, 0, 0]])
     solver = DEMSolver(model)
     steps = 200
@@ -244,10 +243,10 @@ def test_neighbour_list_rebuilds_only_after_half_skin():
     assert st.contacts.builds == expected
 
 
-def test_neighbour_overflow_grows_with_warning():
+def test_neighbour_overflow_grows_with_warning(device):
     mat = Material(E=1e7, nu=0.3, e=0.5)
     r = 1e-3
-    model = ParticleModel([r] * 4, mat, gravity=NO_G, max_neighbours=1, device=DEVICE)
+    model = ParticleModel([r] * 4, mat, gravity=NO_G, max_neighbours=1, device=device)
     x = [[0, 0, 0], [2 * r, 0, 0], [0, 2 * r, 0], [0, 0, 2 * r]]
     with pytest.warns(RuntimeWarning, match="overflow"):
         st = model.state(x)
@@ -256,13 +255,13 @@ def test_neighbour_overflow_grows_with_warning():
     assert len(i) == 3 and set(j[i == 0]) == {1, 2, 3}
 
 
-def test_time_step_formulas_and_limit():
+def test_time_step_formulas_and_limit(device):
     mat = Material()  # Table 2 sand
     r = 0.25e-3
     G = mat.E / (2 * (1 + mat.nu))
     dt_r = math.pi * r * math.sqrt(2650.0 / G) / (0.1631 * 0.4 + 0.8766)
     assert rayleigh_time_step(r, mat) == pytest.approx(dt_r, rel=1e-12)
-    model = ParticleModel([r, 2 * r], mat, walls=[Wall()], device=DEVICE)
+    model = ParticleModel([r, 2 * r], mat, walls=[Wall()], device=device)
     m = 2650.0 * 4 / 3 * math.pi * r**3
     e_pair = mat.E / (2 * (1 - mat.nu**2))
     tc_pair = 2.87 * ((m / 2) ** 2 / (r / 2 * e_pair**2 * 1.0)) ** 0.2
@@ -276,8 +275,8 @@ def test_time_step_formulas_and_limit():
     assert f"{dt_r:.4g}" in str(err.value) and f"{min(tc_pair, tc_wall):.4g}" in str(err.value)
 
 
-def test_nan_position_is_stability_error():
-    model = ParticleModel([1e-3], Material(E=1e7), gravity=NO_G, device=DEVICE)
+def test_nan_position_is_stability_error(device):
+    model = ParticleModel([1e-3], Material(E=1e7), gravity=NO_G, device=device)
     st = model.state([[0, 0, 0]])
     solver = DEMSolver(model)
     solver.step(st)
@@ -304,43 +303,43 @@ def test_bad_material_raises(kwargs, key):
         Material(**kwargs)
 
 
-def test_bad_scene_inputs_raise():
+def test_bad_scene_inputs_raise(device):
     with pytest.raises(SceneError, match="radius"):
-        ParticleModel([1e-3, -1e-3], device=DEVICE)
+        ParticleModel([1e-3, -1e-3], device=device)
     with pytest.raises(SceneError, match="radius"):
-        ParticleModel([1e-3, 0.0], device=DEVICE)
-    model = ParticleModel([1e-3, 1e-3], Material(E=1e7), walls=[Wall()], device=DEVICE)
+        ParticleModel([1e-3, 0.0], device=device)
+    model = ParticleModel([1e-3, 1e-3], Material(E=1e7), walls=[Wall()], device=device)
     with pytest.raises(SceneError, match="overlap"):
         model.state([[0, 0, 0.01], [1.5e-3, 0, 0.01]])  # 25 % overlap
     model.state([[0, 0, 0.01], [1.99e-3, 0, 0.01]])  # 0.5 %: within tolerance
     with pytest.raises(SceneError, match="wall 0"):
         model.state([[0, 0, 0.0], [0, 0, 0.01]])
     with pytest.raises(SceneError, match="periodic"):
-        ParticleModel([1e-3], periodic=(True, False, False), box_lo=(0, 0, 0), box_hi=(0.004, 1, 1), device=DEVICE)
+        ParticleModel([1e-3], periodic=(True, False, False), box_lo=(0, 0, 0), box_hi=(0.004, 1, 1), device=device)
     with pytest.raises(SceneError, match="normal"):
         Wall(normal=(0, 0, 0))
 
 
-def test_virtual_mass_update():
+def test_virtual_mass_update(device):
     """(m + m_v) Δv = (F + m_v a_prev) Δt: a constant force accelerates a grain at F/(m + m_v) from
     rest (a_prev = 0) and at F/m once a_prev = F/m (the steady limit, where the virtual-mass terms
     cancel); torque likewise with I_v = (m_v/m) I. Bad virtual masses are rejected."""
     mat = Material(E=1e7, nu=0.3, e=0.5, mu=0.3, density=2650.0)
-    model = ParticleModel([1e-3], mat, gravity=NO_G, device=DEVICE)
+    model = ParticleModel([1e-3], mat, gravity=NO_G, device=device)
     m, inertia = float(model.mass_np[0]), float(model.inertia_np[0])
     mv = 1.5 * m
     model.set_virtual_mass([mv])
     st = model.state([[0.0, 0.0, 0.0]])
     f, t = np.array([1e-5, 0.0, -2e-5]), np.array([0.0, 3e-12, 0.0])
-    st.external_force.assign(wp.array([f], dtype=wp.vec3, device=DEVICE))
-    st.external_torque.assign(wp.array([t], dtype=wp.vec3, device=DEVICE))
+    st.external_force.assign(wp.array([f], dtype=wp.vec3, device=device))
+    st.external_torque.assign(wp.array([t], dtype=wp.vec3, device=device))
     solver = DEMSolver(model, dt=1e-6)
     solver.step(st)
     v1, w1 = st.velocity.numpy()[0].astype(float), st.angular_velocity.numpy()[0].astype(float)
     assert v1 == pytest.approx(f * 1e-6 / (m + mv), rel=1e-4)
     assert w1 == pytest.approx(t * 1e-6 / (inertia + 1.5 * inertia), rel=1e-4, abs=1e-30)
-    st.virtual_accel.assign(wp.array([f / m], dtype=wp.vec3, device=DEVICE))
-    st.virtual_alpha.assign(wp.array([t / inertia], dtype=wp.vec3, device=DEVICE))
+    st.virtual_accel.assign(wp.array([f / m], dtype=wp.vec3, device=device))
+    st.virtual_alpha.assign(wp.array([t / inertia], dtype=wp.vec3, device=device))
     solver.step(st)
     v2, w2 = st.velocity.numpy()[0].astype(float), st.angular_velocity.numpy()[0].astype(float)
     assert v2 - v1 == pytest.approx(f * 1e-6 / m, rel=1e-4)
@@ -352,20 +351,20 @@ def test_virtual_mass_update():
 
 # -- walls: rigid by a flag, e and mu from the grain unless given (issue 46, item 4) -----------------
 
-def test_rigid_wall_rebounds_with_the_grain_restitution():
+def test_rigid_wall_rebounds_with_the_grain_restitution(device):
     from warp_lbmdem.validation.cases_dem import wall_impact
     mat = Material(E=1e7, nu=0.3, mu=0.2, e=0.7)
-    model, state, _, _ = wall_impact(mat, v=0.5, wall_kw={"rigid": True}, device=DEVICE)
+    model, state, _, _ = wall_impact(mat, v=0.5, wall_kw={"rigid": True}, device=device)
     # rigid: E* = E / (1 - nu^2), twice the same-material wall's; e and mu are the grain's
     assert model._wall_moduli[0][0] == pytest.approx(mat.E / (1 - mat.nu**2), rel=1e-12)
     assert model.wall_params.numpy()[0]["mu"] == pytest.approx(0.2)
     assert float(state.velocity.numpy()[0, 2]) / 0.5 == pytest.approx(0.7, rel=0.02)
 
 
-def test_rigid_wall_with_explicit_e_and_mu_uses_them():
+def test_rigid_wall_with_explicit_e_and_mu_uses_them(device):
     from warp_lbmdem.validation.cases_dem import wall_impact
     mat = Material(E=1e7, nu=0.3, mu=0.2, e=0.7)
-    model, state, _, _ = wall_impact(mat, v=0.5, wall_kw={"rigid": True, "e": 0.4, "mu": 0.6}, device=DEVICE)
+    model, state, _, _ = wall_impact(mat, v=0.5, wall_kw={"rigid": True, "e": 0.4, "mu": 0.6}, device=device)
     assert model.wall_params.numpy()[0]["mu"] == pytest.approx(0.6)
     assert float(state.velocity.numpy()[0, 2]) / 0.5 == pytest.approx(0.4, rel=0.02)
     # and an explicit e/mu on a Material(E=inf) wall: no warning, the given values
@@ -373,30 +372,30 @@ def test_rigid_wall_with_explicit_e_and_mu_uses_them():
     import warnings
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        m = ParticleModel([1e-3], grain, walls=[Wall(material=Material(E=math.inf), e=0.7, mu=0.2)], device=DEVICE)
+        m = ParticleModel([1e-3], grain, walls=[Wall(material=Material(E=math.inf), e=0.7, mu=0.2)], device=device)
     assert m._wall_moduli[0][0] == pytest.approx(grain.E / (1 - grain.nu**2), rel=1e-12)
 
 
-def test_rigid_material_wall_taking_material_defaults_warns():
+def test_rigid_material_wall_taking_material_defaults_warns(device):
     grain = Material(E=1e7, nu=0.3, mu=0.2, e=0.7)
     with pytest.warns(RuntimeWarning, match=r"e = 0.3 \(the grain's 0.7\) and mu = 0.5 \(the grain's 0.2\).*rigid=True"):
-        m = ParticleModel([1e-3], grain, walls=[Wall(material=Material(E=math.inf))], device=DEVICE)
+        m = ParticleModel([1e-3], grain, walls=[Wall(material=Material(E=math.inf))], device=device)
     assert m.wall_params.numpy()[0]["mu"] == pytest.approx(0.5)  # what was asked for, but said aloud
     with pytest.raises(SceneError, match="wall.rigid"):
         Wall(rigid=True, material=Material(E=1e8))
     with pytest.raises(SceneError, match="wall.e"):
         Wall(rigid=True, e=0.0)
     # the default wall stays the grain's own material (the packings and scenes use it)
-    soft = ParticleModel([1e-3], grain, walls=[Wall()], device=DEVICE)
+    soft = ParticleModel([1e-3], grain, walls=[Wall()], device=device)
     assert soft._wall_moduli[0][0] == pytest.approx(grain.E / (2 * (1 - grain.nu**2)), rel=1e-12)
 
 
-def test_dem_solver_default_v_max_from_box_and_state():
+def test_dem_solver_default_v_max_from_box_and_state(device):
     from warp_lbmdem.dem import default_v_max
     mat = Material(E=1e7, nu=0.3)
-    free = ParticleModel([1e-3], mat, device=DEVICE)
+    free = ParticleModel([1e-3], mat, device=device)
     assert DEMSolver(free).v_max == 1.0  # no box, no state: the floor (the earlier fixed default)
-    tall = ParticleModel([1e-3], mat, box_lo=(0, 0, 0), box_hi=(0.01, 0.01, 0.2), device=DEVICE)
+    tall = ParticleModel([1e-3], mat, box_lo=(0, 0, 0), box_hi=(0.01, 0.01, 0.2), device=device)
     assert DEMSolver(tall).v_max == pytest.approx(math.sqrt(2 * 9.81 * 0.2))  # free fall over the box
     st = tall.state([[0.005, 0.005, 0.1]], velocities=[[0, 0, -3.0]])
     sol = DEMSolver(tall, state=st)

@@ -38,18 +38,17 @@ from warp_lbmdem.scene import load_scene
 from warp_lbmdem.simulation import Simulation
 
 wp.config.quiet = True
-DEVICE = "cpu"
 NO_G = (0.0, 0.0, 0.0)
 E_SCENE = 6.1e8  # the scenes' grain (source study, Table 2)
 R = 0.5e-3  # a 1 mm grain
 
 
 # ----------------------------------------------------------------------------- DEM impacts
-def _impact(E, v, dt=None, v_max=None, steps_per_tc=None, r=R):
+def _impact(E, v, dt=None, v_max=None, steps_per_tc=None, r=R, *, device):
     """Elastic sphere on a same-material plane. dt: None = the solver's critical step at v_max (or
     t_c / steps_per_tc). Returns dict with measured/theory F, δ, t_c, the step and δ_max / R."""
     mat = Material(E=E, nu=0.4, mu=0.5, e=1.0, density=2650.0)
-    model = ParticleModel([r], mat, walls=[Wall((0, 0, 0), (0, 0, 1))], gravity=NO_G, device=DEVICE)
+    model = ParticleModel([r], mat, walls=[Wall((0, 0, 0), (0, 0, 1))], gravity=NO_G, device=device)
     m = float(model.mass_np[0])
     d_th, f_th, t_th = hertz_theory(m, r, model._wall_moduli[0][0], v)
     if steps_per_tc is not None:
@@ -71,13 +70,13 @@ def _assert_hertz(r, rel=0.01):
     assert r["rebound"] == pytest.approx(1.0, abs=0.01)
 
 
-def test_very_stiff_contacts_hertz_at_new_critical_step():
-    base = ParticleModel([R], Material(E=E_SCENE, nu=0.4), walls=[Wall()], gravity=NO_G, device=DEVICE)
-    stiff = _impact(100 * E_SCENE, 0.5)  # dt = the stiff material's critical step
+def test_very_stiff_contacts_hertz_at_new_critical_step(device):
+    base = ParticleModel([R], Material(E=E_SCENE, nu=0.4), walls=[Wall()], gravity=NO_G, device=device)
+    stiff = _impact(100 * E_SCENE, 0.5, device=device)  # dt = the stiff material's critical step
     # the stable step shrinks as E^-1/2 (Rayleigh): ×100 stiffer -> 10× smaller step
     assert stiff["dt"] == pytest.approx(base.critical_time_step(0.5) / 10.0, rel=1e-6)
     _assert_hertz(stiff)
-    fine = _impact(100 * E_SCENE, 0.5, steps_per_tc=200)
+    fine = _impact(100 * E_SCENE, 0.5, steps_per_tc=200, device=device)
     _assert_hertz(fine)
     assert abs(fine["duration"] / fine["duration_ref"] - 1.0) < 0.01
     # the original material's step on the stiff grains: rejected, naming both numbers
@@ -88,10 +87,10 @@ def test_very_stiff_contacts_hertz_at_new_critical_step():
     assert f"{dt_old:.4g}" in msg and f"{stiff['dt']:.4g}" in msg, msg
 
 
-def test_very_soft_contacts_overlap_reported_and_bounded():
-    soft = _impact(E_SCENE / 1000.0, 0.5)
+def test_very_soft_contacts_overlap_reported_and_bounded(device):
+    soft = _impact(E_SCENE / 1000.0, 0.5, device=device)
     _assert_hertz(soft)
-    fine = _impact(E_SCENE / 1000.0, 0.5, steps_per_tc=200)
+    fine = _impact(E_SCENE / 1000.0, 0.5, steps_per_tc=200, device=device)
     _assert_hertz(fine)
     # the peak overlap is reported by the impact helper and agrees with Hertz: ~14 % of R at
     # 0.5 m/s (the scene material: 0.9 %); below 0.2 R, the edge of the small-strain Hertz range
@@ -99,15 +98,15 @@ def test_very_soft_contacts_overlap_reported_and_bounded():
           f"{soft['steps_per_contact']:.1f} steps per contact")
     assert 0.05 < soft["overlap_over_radius"] < 0.2
     # same impact on the scene's material: a small-strain contact
-    assert _impact(E_SCENE, 0.5)["overlap_over_radius"] < 0.01
+    assert _impact(E_SCENE, 0.5, device=device)["overlap_over_radius"] < 0.01
 
 
-def test_high_speed_impact_20_m_s():
-    fast = _impact(E_SCENE, 20.0, steps_per_tc=200)
+def test_high_speed_impact_20_m_s(device):
+    fast = _impact(E_SCENE, 20.0, steps_per_tc=200, device=device)
     _assert_hertz(fast)
     # the critical step at v_max = 20 m/s: for this material Rayleigh sets it (the Hertz contact
     # time at 20 m/s is still 2× longer), so it equals the 1 m/s step and F, δ stay within 1 %
-    at_crit = _impact(E_SCENE, 20.0)
+    at_crit = _impact(E_SCENE, 20.0, device=device)
     m = at_crit["model"]
     assert m.critical_time_step(20.0) == pytest.approx(m.critical_time_step(1.0))
     assert at_crit["force"] == pytest.approx(at_crit["force_ref"], rel=0.01)
@@ -115,7 +114,7 @@ def test_high_speed_impact_20_m_s():
     assert at_crit["solver"].check_velocity(at_crit["state"]) == pytest.approx(20.0, rel=0.01)
     # a material whose step is set by the Hertz contact time at 20 m/s (E / 1000): a step
     # sized for 1 m/s is too long at 20 m/s -> StabilityError with the speed and both steps
-    soft = ParticleModel([R], Material(E=E_SCENE / 1000.0, nu=0.4), walls=[Wall()], gravity=NO_G, device=DEVICE)
+    soft = ParticleModel([R], Material(E=E_SCENE / 1000.0, nu=0.4), walls=[Wall()], gravity=NO_G, device=device)
     assert soft.critical_time_step(20.0) < soft.critical_time_step(1.0)
     solver = DEMSolver(soft, v_max=1.0)
     st = soft.state([[0.0, 0.0, 2 * R]], velocities=[[0.0, 0.0, -20.0]])
@@ -155,19 +154,19 @@ def lattice_bed(d_big=1.0e-3, d_small=0.45e-3, nxy=3, nz=4, gap=1.05, small_laye
 BED_SETTINGS = ["flow.hydraulic_gradient=0.01", "run.max_steps=3000", "run.output_frames=0"]
 
 
-def _bed_sim(packing, *overrides):
-    return Simulation(load_scene("default", overrides=BED_SETTINGS + list(overrides)), device=DEVICE, packing=packing)
+def _bed_sim(packing, *overrides, device):
+    return Simulation(load_scene("default", overrides=BED_SETTINGS + list(overrides)), device=device, packing=packing)
 
 
 def _resolution_warnings(caught):
     return [str(w.message) for w in caught if "cells per diameter" in str(w.message)]
 
 
-def test_grains_below_three_cells_warn():
+def test_grains_below_three_cells_warn(device):
     bed = lattice_bed()  # d50 = 1 mm, d_min = 0.45 mm
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        sim = _bed_sim(bed, "domain.cells_per_diameter=4")  # 4 × 0.45 = 1.8 cells
+        sim = _bed_sim(bed, "domain.cells_per_diameter=4", device=device)  # 4 × 0.45 = 1.8 cells
         res = sim.run()
     msgs = _resolution_warnings(caught)
     assert len(msgs) == 1, [str(w.message) for w in caught]
@@ -178,17 +177,17 @@ def test_grains_below_three_cells_warn():
     # 8 cells per d50: the fine grains get 3.6 cells, no warning
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        _bed_sim(bed, "domain.cells_per_diameter=8")
+        _bed_sim(bed, "domain.cells_per_diameter=8", device=device)
     assert not _resolution_warnings(caught)
 
 
-def test_grains_touching_pressure_planes():
+def test_grains_touching_pressure_planes(device):
     """buffer_cells = 0: the bed's end grains reach the inlet and outlet (Zou–He pressure) layers.
     Decision: allowed — it runs, k is finite and within 1 % of the buffered run (measured +0.02 %)."""
     bed = lattice_bed(nz=3, small_layers=())  # the top caps reach 0.7 cell into the outlet layer
     ks = {}
     for buf in (4, 0):
-        sim = _bed_sim(bed, "domain.cells_per_diameter=6", f"domain.buffer_cells={buf}")
+        sim = _bed_sim(bed, "domain.cells_per_diameter=6", f"domain.buffer_cells={buf}", device=device)
         eps = sim.solid_fraction
         if buf == 0:
             assert eps[0].max() > 0.5 and eps[-1].max() > 0.5  # grains in both face layers
@@ -211,7 +210,7 @@ def test_grains_touching_pressure_planes_packed_bed():
 
 
 # ----------------------------------------------------------------------------- dense packing
-def test_dense_packing_many_contacts_slots_grow():
+def test_dense_packing_many_contacts_slots_grow(device):
     """FCC in a periodic box, 0.5 % overlap: 12 contacts per grain (6 per grain in the half list)
     with only 4 slots: the list grows with a warning, every contact is kept, the DEM is stable."""
     r, cells = R, 3
@@ -226,7 +225,7 @@ def test_dense_packing_many_contacts_slots_grow():
     vel = rng.normal(scale=1e-3, size=pos.shape)
     model = ParticleModel(np.full(n, r), Material(E=E_SCENE, nu=0.4, mu=0.5, e=0.3), box_lo=np.zeros(3),
                           box_hi=np.full(3, cells * a), periodic=(True, True, True), gravity=NO_G, max_neighbours=4,
-                          device=DEVICE)
+                          device=device)
     with pytest.warns(RuntimeWarning, match="neighbour list overflow.*4 slots"):
         state = model.state(pos, velocities=vel)
     assert state.contacts.capacity >= 6
@@ -255,7 +254,7 @@ def test_dense_packing_many_contacts_slots_grow():
 
 
 # ----------------------------------------------------------------------------- periodic crossing
-def test_grain_crossing_periodic_face_while_coupled():
+def test_grain_crossing_periodic_face_while_coupled(device):
     """A sphere (radius 3 cells) dragged at U = 0.02 along x through a fully periodic 16³ box,
     re-voxelised every step (PsmLattice wraps it across x = 0 / 16); as in cases_coupling.
     dragged_sphere, a uniform body force returns the momentum it gives the fluid.  The drag
@@ -263,7 +262,7 @@ def test_grain_crossing_periodic_face_while_coupled():
     within 2 %; the transverse force stays small; nothing is NaN."""
     n, radius, u, tau = 16, 3.0, 0.02, 1.0
     x0 = 4.25
-    model, psm = sphere_psm((n, n, n), [[x0, 8.5, 8.5]], [radius], velocities=[[u, 0, 0]], device=DEVICE, tau=tau,
+    model, psm = sphere_psm((n, n, n), [[x0, 8.5, 8.5]], [radius], velocities=[[u, 0, 0]], device=device, tau=tau,
                             body_force=(1e-30, 0.0, 0.0))
     d = model.device
     solver = FluidSolver(model)
