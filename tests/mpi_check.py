@@ -20,9 +20,12 @@ Cases
                                raises, if any (per rank: "raised", "message").
   settling [KEY=VALUE ...]     the settling sphere (moving grain) for 40 steps: its history against one rank.
   refused SCENE [KEY=VALUE]    the SceneError, if any, of building the Simulation of SCENE on several ranks.
+
+The environment variable LBMDEM_TEST_DEVICE (cpu, cuda:0, ...), when set, is every rank's Warp device.
 """
 
 import json
+import os
 import sys
 import time
 import traceback
@@ -277,6 +280,8 @@ CASES = {"duct": case_duct, "bed": case_bed, "ring": case_ring, "sim": case_sim,
 
 def main(argv):
     comm = MPI.COMM_WORLD
+    if os.environ.get("LBMDEM_TEST_DEVICE"):  # the test's --device: every rank on that device
+        wp.set_device(os.environ["LBMDEM_TEST_DEVICE"])
     if len(argv) < 2 or argv[0] not in CASES:
         if comm.Get_rank() == 0:
             print(f"usage: mpiexec -n N python {__file__} CASE OUT.json [ARGS]; CASE one of {sorted(CASES)}",

@@ -283,12 +283,14 @@ def _require_mpi():
     assert _mpiexec() is not None, "mpiexec not found: pip install '.[test]' installs MPICH's mpiexec"
 
 
-def run_check(tmp_path, n, case, *args, timeout=300):
-    """mpiexec -n n python tests/mpi_check.py case OUT args; the JSON rank 0 wrote."""
+def run_check(tmp_path, n, case, *args, device, timeout=300):
+    """mpiexec -n n python tests/mpi_check.py case OUT args on ``device`` (every rank on that one device);
+    the JSON rank 0 wrote."""
     _require_mpi()
     out = Path(tmp_path) / f"{case}-{n}.json"
     cmd = [_mpiexec(), "-n", str(n), sys.executable, str(MPI_CHECK), case, str(out), *map(str, args)]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=_mpi_env(), cwd=HERE.parent)
+    env = {**_mpi_env(), "LBMDEM_TEST_DEVICE": device}  # mpi_check.py makes it Warp's default device
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=HERE.parent)
     assert p.returncode == 0, f"{' '.join(cmd)} exited {p.returncode}:\n{p.stderr[-4000:]}"
     d = json.loads(out.read_text())
     assert d["case"] == case and d["size"] == n
@@ -305,7 +307,12 @@ def _per_spec(d):
     return out
 
 
-def assert_bit_identical(results, n):
+def _halo_paths(device):
+    """How the ranks' halos travel: through host memory on the CPU; on a GPU CUDA-aware MPI or pinned staging."""
+    return {"host"} if device == "cpu" else {"cuda-aware", "pinned-host staging"}
+
+
+def assert_bit_identical(results, n, device):
     """Every rank's owned layers hold the one-rank populations, ρ, u and solid flags exactly."""
     assert len(results) == n
     layers = [x["layers"] for x in results]
@@ -317,7 +324,7 @@ def assert_bit_identical(results, n):
         assert x["f_max_abs_diff"] == 0.0
         assert x["rho_identical"] and x["u_identical"] and x["solid_identical"], where
         assert x["f_owned_nonzero"] > 0  # the flow moved off the rest state
-        assert x["halo_path"] == "host"
+        assert x["halo_path"] in _halo_paths(device)
     # the reductions over the ranks: the same on every rank, and the one rank's
     assert len({x["mass_ranks"] for x in results}) == 1
     m1 = results[0]["mass_one_rank"]
@@ -329,10 +336,10 @@ def assert_bit_identical(results, n):
 
 
 @pytest.mark.parametrize("n", [2, 3])
-def test_mpi_duct_bit_identical(tmp_path, n):
-    d = run_check(tmp_path, n, "duct")
+def test_mpi_duct_bit_identical(tmp_path, n, device):
+    d = run_check(tmp_path, n, "duct", device=device)
     res = _per_spec(d)[None]
-    assert_bit_identical(res, n)
+    assert_bit_identical(res, n, device)
     for x in res:
         assert x["solid_owned"] == 0
         faces = (x["below"] is not None) + (x["above"] is not None)
@@ -349,15 +356,15 @@ BED_SPECS = ["fp32:lattice", "fp64:lattice", "fp16:lattice", "fp32:fluid", "fp64
 
 
 @pytest.fixture(scope="module")
-def bed_run(tmp_path_factory):
+def bed_run(tmp_path_factory, device):
     _require_mpi()
-    return _per_spec(run_check(tmp_path_factory.mktemp("bed"), 2, "bed", *BED_SPECS))
+    return _per_spec(run_check(tmp_path_factory.mktemp("bed"), 2, "bed", *BED_SPECS, device=device))
 
 
 @pytest.mark.parametrize("spec", BED_SPECS)
-def test_mpi_bed_bit_identical(bed_run, spec):
+def test_mpi_bed_bit_identical(bed_run, spec, device):
     res = bed_run[spec]
-    assert_bit_identical(res, 2)
+    assert_bit_identical(res, 2, device)
     prec, storage = spec.split(":")[:2]
     assert all(x["precision"] == prec and x["storage"] == storage for x in res)
     assert all(x["solid_owned"] > 0 for x in res)  # grains in both blocks, links cut at the face
@@ -373,12 +380,12 @@ def test_mpi_bed_the_precisions_differ(bed_run):
 
 
 @pytest.mark.parametrize("n, specs", [(2, ["fp32:lattice", "fp16:fluid"]), (3, ["fp32:lattice", "fp64:fluid"])])
-def test_mpi_ring_across_the_periodic_seam(tmp_path, n, specs):
-    by = _per_spec(run_check(tmp_path, n, "ring", *specs))
+def test_mpi_ring_across_the_periodic_seam(tmp_path, n, specs, device):
+    by = _per_spec(run_check(tmp_path, n, "ring", *specs, device=device))
     assert sorted(by) == sorted(specs)
     for spec in specs:
         res = by[spec]
-        assert_bit_identical(res, n)
+        assert_bit_identical(res, n, device)
         assert res[0]["grains_across_seam"] >= 2
         for x in res:  # a ring: every rank has both neighbours
             assert x["below"] == (x["rank"] - 1) % n and x["above"] == (x["rank"] + 1) % n
@@ -402,7 +409,7 @@ def _same(a, b):
     return a == b or (isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b))
 
 
-def assert_sim_identical(d, n):
+def assert_sim_identical(d, n, device):
     for r in d["ranks"]:
         x = r["results"][0]
         for key in ("k_m_s", "discharge_velocity_m_s", "pressure_drop_pa", "porosity", "steps"):
@@ -412,7 +419,7 @@ def assert_sim_identical(d, n):
         assert x["mpi_one_rank"] is None  # comm=None runs the whole lattice
         mpi = x["mpi"]
         nz = x["lattice_shape"][2]
-        assert mpi["ranks"] == n and mpi["split_axis"] == "z" and mpi["halo_path"] == "host"
+        assert mpi["ranks"] == n and mpi["split_axis"] == "z" and mpi["halo_path"] in _halo_paths(device)
         assert len(mpi["layers"]) == n and mpi["layers"][0][0] == 0 and mpi["layers"][-1][1] == nz
         assert all(a[1] == b[0] and b[1] - b[0] >= 2 for a, b in zip(mpi["layers"], mpi["layers"][1:]))
         assert x["slab"]["layers"] == mpi["layers"][x["rank"]]
@@ -420,18 +427,18 @@ def assert_sim_identical(d, n):
     assert len({r["results"][0]["ranks"]["k_m_s"] for r in d["ranks"]}) == 1
 
 
-def test_mpi_simulation_default_bed_k_identical(tmp_path, packing_file):
-    d = run_check(tmp_path, 2, "sim", packing_file)
-    assert_sim_identical(d, 2)
+def test_mpi_simulation_default_bed_k_identical(tmp_path, packing_file, device):
+    d = run_check(tmp_path, 2, "sim", packing_file, device=device)
+    assert_sim_identical(d, 2, device)
     x = d["ranks"][0]["results"][0]
     assert x["ranks"]["pressure_drop_pa"] > 0  # pressure-driven: the planes' pressures from both blocks
 
 
-def test_mpi_simulation_sphere_array_k_identical(tmp_path):
+def test_mpi_simulation_sphere_array_k_identical(tmp_path, device):
     """Fully periodic (the ranks a ring) and body-force driven, at the Simulation level."""
     n = 2
-    d = run_check(tmp_path, n, "sphere_array")
-    assert_sim_identical(d, n)
+    d = run_check(tmp_path, n, "sphere_array", device=device)
+    assert_sim_identical(d, n, device)
     x = d["ranks"][0]["results"][0]
     assert x["lattice_shape"][2] >= 2 * n and math.isnan(x["ranks"]["pressure_drop_pa"])  # body-force driven
 
@@ -440,21 +447,21 @@ def test_mpi_simulation_sphere_array_k_identical(tmp_path):
     ("sphere_array_sc", ["domain.cells_per_diameter=8"], "partially saturated cells"),  # psm on a periodic z
     ("default", ["fluid.interpolation=quadratic", "domain.cells_per_diameter=5"], "quadratic"),
 ])
-def test_mpi_simulation_refused_on_several_ranks(tmp_path, packing_file, scene, overrides, why):
+def test_mpi_simulation_refused_on_several_ranks(tmp_path, packing_file, scene, overrides, why, device):
     if scene == "default":
         overrides = overrides + ["particles.source=file", f"particles.file={packing_file}"]
-    d = run_check(tmp_path, 2, "refused", scene, *overrides)
+    d = run_check(tmp_path, 2, "refused", scene, *overrides, device=device)
     for r in d["ranks"]:
         x = r["results"][0]
         assert x["raised"] == "SceneError", x
         assert "2 MPI ranks" in x["message"] and "one rank only" in x["message"] and why in x["message"]
 
 
-def test_mpi_settling_sphere_follows_one_rank(tmp_path):
+def test_mpi_settling_sphere_follows_one_rank(tmp_path, device):
     """A moving grain (partially saturated cells and the DEM) in a closed box on two ranks: the force summed over
     the blocks moves every rank's copy of the grain alike, along one rank's trajectory.  (Not bit for bit: the
     blocks voxelise the grain in their own coordinates.)"""
-    d = run_check(tmp_path, 2, "settling")
+    d = run_check(tmp_path, 2, "settling", device=device)
     for r in d["ranks"]:
         x = r["results"][0]
         assert x["steps"] == [40, 40] and x["mpi"]["ranks"] == 2
