@@ -245,7 +245,7 @@ def test_reference_tables_travel_with_the_package():
     assert zick_homsy_table()[0.125] == 4.292
 
 
-def test_force_reduction_matches_a_direct_sum():
+def test_force_reduction_matches_a_direct_sum(device):
     """The chunked force/torque reduction equals Σ over a grain's (cell, slot) entries, with
     grains sharing cells and wrapping a periodic face."""
     import numpy as np
@@ -255,17 +255,17 @@ def test_force_reduction_matches_a_direct_sum():
     from warp_lbmdem.coupling import PsmLattice
     from warp_lbmdem.lbm import FluidModel
 
-    model = FluidModel(shape=(20, 16, 18), tau=0.8, psm=True, device="cpu")
+    model = FluidModel(shape=(20, 16, 18), tau=0.8, psm=True, device=device)
     pos = np.array([[5.0, 8.0, 9.0], [9.5, 8.0, 9.0], [19.0, 3.0, 4.0]])
     psm = PsmLattice(model, 3, dx=1.0, dt=1.0, max_radius_m=3.0)
-    zero = wp.zeros(3, dtype=wp.vec3, device="cpu")
-    psm.update(wp.array(pos, dtype=wp.vec3, device="cpu"), zero, zero,
-               wp.array([3.0, 2.5, 3.0], dtype=float, device="cpu"))
+    zero = wp.zeros(3, dtype=wp.vec3, device=device)
+    psm.update(wp.array(pos, dtype=wp.vec3, device=device), zero, zero,
+               wp.array([3.0, 2.5, 3.0], dtype=float, device=device))
     a = psm.arrays
     n = psm.entries_used()
     rng = np.random.default_rng(0)
     ex = rng.normal(size=a.psm_exchange.shape + (3,)).astype(np.float32)
-    a.psm_exchange.assign(wp.array(ex, dtype=wp.vec3, device="cpu"))
+    a.psm_exchange.assign(wp.array(ex, dtype=wp.vec3, device=device))
     f8, t8 = (x.numpy().copy() for x in psm.hydrodynamic_forces())
     pid = a.psm_particle.numpy()[:n]
     cells = a.psm_cell.numpy()[:n]
@@ -359,7 +359,9 @@ def test_fluid_storage_with_grains_at_rest_matches_the_lattice_storage():
     fully covered bounce-back cells and pressure faces give the lattice storage's fluid populations
     and momentum exchange bit for bit, with the exchange (ε from the grain slots) and without it
     (the frozen bed: ε per column, gathered from the coupling's per-cell field).  When the coupling
-    re-voxelises (grains moved between steps), the solver gathers ε again."""
+    re-voxelises (grains moved between steps), the solver gathers ε again.
+    CPU only: two voxelisations are compared bit for bit, and on CUDA the voxeliser's atomics may put a
+    cell's grains in other slots from one to the next (the split-vs-fused test compares per cell there)."""
     from warp_lbmdem.coupling import PsmLattice
     from warp_lbmdem.coupling import FULLY_COVERED
     from warp_lbmdem.lbm import FluidModel, FluidSolver
@@ -407,7 +409,9 @@ def test_fluid_cell_list_launch_matches_the_lattice_launch():
     each cell's total ε from a per-cell field instead of the grain slots: the populations are the
     same bit for bit.  The old bounce-back (the pull reads the cell's own opposite population where
     the link mask says solid) gives the fluid cells' populations and the exchange bit for bit as
-    the bounce slots (the default), with both launches."""
+    the bounce slots (the default), with both launches.
+    CPU only: two voxelisations are compared bit for bit, and on CUDA the voxeliser's atomics may put a
+    cell's grains in other slots from one to the next (the split-vs-fused test compares per cell there)."""
     from warp_lbmdem.coupling import PsmLattice
     from warp_lbmdem.coupling import FULLY_COVERED
     from warp_lbmdem.lbm import FluidModel, FluidSolver

@@ -28,12 +28,12 @@ def image_scene(voxel, **sections):
     return scene_from_dict(data)
 
 
-def run_image(scene, img):
+def run_image(scene, img, *, device):
     from warp_lbmdem.simulation import Simulation
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        sim = Simulation(scene, device="cpu", image=img)
+        sim = Simulation(scene, device=device, image=img)
         return sim, sim.run()
 
 
@@ -53,7 +53,7 @@ def zick_homsy_K(phi):
     return float(np.interp(phi, ph, [tab[p] for p in ph]))
 
 
-def periodic_body_force_K(ball, vox, tol):
+def periodic_body_force_K(ball, vox, tol, *, device):
     """K (m²) of the voxel solid ``ball`` (a cube) as a fully periodic cell driven by a body force along z,
     stepped by hand with the bare FluidSolver (no image route): the mean superficial velocity over the
     force, until it changes by less than ``tol`` (relative) per 200 steps."""
@@ -61,7 +61,7 @@ def periodic_body_force_K(ball, vox, tol):
 
     g = 1e-6
     m = FluidModel(shape=ball.shape[::-1], tau=1.0, periodic=(True, True, True), body_force=(0.0, 0.0, g),
-                   solid=ball, device="cpu")
+                   solid=ball, device=device)
     solver, a, b = FluidSolver(m), m.state(), m.state()
     prev = 0.0
     for _ in range(40):
@@ -101,13 +101,13 @@ def test_flood_fill_and_percolation():
 
 # ----------------------------------------------------------------------------- the simple cubic array
 @pytest.mark.parametrize("d, L, reps, tol", [(8, 11, 2, 0.15), (16, 22, 2, 0.06)])
-def test_sc_array_image_against_zick_homsy(d, L, reps, tol):
+def test_sc_array_image_against_zick_homsy(d, L, reps, tol, device):
     """A voxelised sphere array (two cubes along z), pressure-driven along z: porosity exact from the
     voxels, K within `tol` of Zick & Homsy at the nominal solid fraction φ = π d³/(6 L³) = 0.2014
     (measured: 8 voxels/d +9.3 %, 16 voxels/d −3.0 %; the staircase sphere's error)."""
     img, ball = sc_array_image(d, L, reps)
     vox = 1e-4 / d
-    sim, r = run_image(image_scene(vox), img)
+    sim, r = run_image(image_scene(vox), img, device=device)
     assert r.converged
     assert r.porosity == 1.0 - ball.sum() / ball.size  # exact: voxels
     assert r.extra["connected_porosity"] == pytest.approx(r.porosity)
@@ -120,20 +120,20 @@ def test_sc_array_image_against_zick_homsy(d, L, reps, tol):
     assert abs(u[0]) < 1e-3 * u[2] and abs(u[1]) < 1e-3 * u[2]
 
 
-def test_sc_array_image_against_the_periodic_body_force_flow():
+def test_sc_array_image_against_the_periodic_body_force_flow(device):
     """The image route's measurement (pressure faces, buffers, the plane pressures' fitted slope) against
     the same voxel sphere in a fully periodic cube driven by a body force (no faces, no planes: the
     staircase array's own K): within 6 % (measured −4.6 % for 2 cubes, −1.8 % for 6)."""
     d, L = 8, 11
     img, ball = sc_array_image(d, L, 2)
     vox = 1e-4 / d
-    _, r = run_image(image_scene(vox), img)
-    assert r.K_m2 == pytest.approx(periodic_body_force_K(ball, vox, 1e-6), rel=0.06)
+    _, r = run_image(image_scene(vox), img, device=device)
+    assert r.K_m2 == pytest.approx(periodic_body_force_K(ball, vox, 1e-6, device=device), rel=0.06)
 
 
 # ----------------------------------------------------------------------------- a slot between plates
 @pytest.mark.parametrize("axis", ["z", "x"])
-def test_slot_image_against_poiseuille(axis):
+def test_slot_image_against_poiseuille(axis, device):
     """Two solid plates (one voxel thick) normal to y, periodic in the third axis: K = h²/12 · h/H
     (superficial over the whole section), h = H − 2 (half-way walls); the flow along x runs on the
     turned image."""
@@ -142,7 +142,7 @@ def test_slot_image_against_poiseuille(axis):
     img[:, 0, :] = 1
     img[:, -1, :] = 1
     vox = 1e-5
-    sim, r = run_image(image_scene(vox, domain={"flow_axis": axis}), img)
+    sim, r = run_image(image_scene(vox, domain={"flow_axis": axis}), img, device=device)
     h = H - 2
     K = (h * vox) ** 2 / 12.0 * h / H
     assert r.K_m2 == pytest.approx(K, rel=0.01)
@@ -150,7 +150,7 @@ def test_slot_image_against_poiseuille(axis):
 
 
 # ----------------------------------------------------------------------------- the tensor
-def test_layered_image_tensor():
+def test_layered_image_tensor(device):
     """Layers normal to z of two simple cubic arrays (sphere of 4 and of 7 voxels in cubes of 8, 16 voxels
     each): the tensor is diagonal and symmetric, k_xx = k_yy (the layers' symmetry), the smallest principal
     value along z, and the diagonal lies between the harmonic and arithmetic means of the layers' own k
@@ -161,10 +161,10 @@ def test_layered_image_tensor():
         return x * x + y * y + z * z < (d / 2) ** 2
 
     a, b = np.tile(cube(4), (2, 2, 2)), np.tile(cube(7), (2, 2, 2))
-    k_a = run_image(image_scene(1e-5), np.tile(a, (2, 1, 1)).astype(np.uint8))[1].k_m_s
-    k_b = run_image(image_scene(1e-5), np.tile(b, (2, 1, 1)).astype(np.uint8))[1].k_m_s
+    k_a = run_image(image_scene(1e-5), np.tile(a, (2, 1, 1)).astype(np.uint8), device=device)[1].k_m_s
+    k_b = run_image(image_scene(1e-5), np.tile(b, (2, 1, 1)).astype(np.uint8), device=device)[1].k_m_s
     harmonic, arithmetic = 2.0 / (1.0 / k_a + 1.0 / k_b), 0.5 * (k_a + k_b)
-    _, r = run_image(image_scene(1e-5, image={"tensor": True}), np.concatenate([a, b]).astype(np.uint8))
+    _, r = run_image(image_scene(1e-5, image={"tensor": True}), np.concatenate([a, b]).astype(np.uint8), device=device)
     k = np.asarray(r.extra["k_tensor_m_s"])
     t = r.extra["tensor"]
     assert k.shape == (3, 3)
@@ -181,14 +181,14 @@ def test_layered_image_tensor():
 
 
 # ----------------------------------------------------------------------------- refusals (exit 2)
-def test_non_percolating_image_is_refused(tmp_path):
+def test_non_percolating_image_is_refused(tmp_path, device):
     img = np.zeros((12, 6, 6), dtype=np.uint8)
     img[6] = 1
     np.save(tmp_path / "closed.npy", img)
     scene = tmp_path / "s.toml"
     scene.write_text('[scene]\nkind = "image"\n[image]\nfile = "closed.npy"\nvoxel_size_m = 1e-5\n')
     with pytest.raises(SceneError, match="does not percolate"):
-        run_image(load_scene(scene), None)
+        run_image(load_scene(scene), None, device=device)
     assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--quiet"]) == 2
     # along x it percolates
     assert percolating_pores(image_from_array(img, 1e-5).oriented(0))[1] > 0
@@ -206,7 +206,7 @@ def test_raw_file_of_the_wrong_size_names_image_shape(tmp_path, capsys):
     assert load_scene(scene, ["image.shape=[4, 5, 6]"]).image.shape == (4, 5, 6)  # the right size loads
 
 
-def test_image_validation_messages(tmp_path):
+def test_image_validation_messages(tmp_path, device):
     with pytest.raises(SceneError, match="image.file.*no such file"):
         image_scene(1e-5, image={"file": str(tmp_path / "missing.npy")})
     with pytest.raises(SceneError, match="image.voxel_size_m is required"):
@@ -218,9 +218,9 @@ def test_image_validation_messages(tmp_path):
     np.save(tmp_path / "flat.npy", np.zeros((4, 4), dtype=np.uint8))
     sc = image_scene(1e-5, image={"file": str(tmp_path / "flat.npy")})
     with pytest.raises(SceneError, match="3-D"):
-        run_image(sc, None)
+        run_image(sc, None, device=device)
     with pytest.raises(SceneError, match="no pore voxel"):
-        run_image(image_scene(1e-5), np.ones((6, 4, 4), dtype=np.uint8))
+        run_image(image_scene(1e-5), np.ones((6, 4, 4), dtype=np.uint8), device=device)
 
 
 # ----------------------------------------------------------------------------- the command line
@@ -264,19 +264,19 @@ def test_packaged_image_sample_scene_plans():
 
 
 @pytest.mark.parametrize("sets", [(), ("fluid.storage='fluid'",), ("domain.flow_axis='y'", "fluid.precision='fp64'")])
-def test_image_memory_plan_matches_allocation(sets):
+def test_image_memory_plan_matches_allocation(sets, device):
     from test_memory_plan import warp_bytes
 
     from warp_lbmdem.simulation import Simulation
 
     sc = load_scene("image_sample", list(sets))
-    sim = Simulation(sc, device="cpu")
+    sim = Simulation(sc, device=device)
     lv = sim.memory_plan.levels[0]
     assert lv.shape == sim.shape
     assert lv.device_bytes == pytest.approx(warp_bytes(sim), rel=0.3), lv.parts
 
 
-def test_duct_image_with_lateral_walls_against_the_series():
+def test_duct_image_with_lateral_walls_against_the_series(device):
     """domain.lateral = "walls": a rectangular duct, b = 8 voxels between the lattice's x walls (half-way
     outside the image) and a = 16 between two solid plates of the image (y), against the series solution
     K = b²/12 (1 − 192 b/(π⁵ a) Σ_odd tanh(nπa/2b)/n⁵), superficial over the image's section."""
@@ -285,7 +285,7 @@ def test_duct_image_with_lateral_walls_against_the_series():
     img[:, 0, :] = 1
     img[:, -1, :] = 1
     vox = 1e-5
-    _, r = run_image(image_scene(vox, domain={"lateral": "walls"}), img)
+    _, r = run_image(image_scene(vox, domain={"lateral": "walls"}), img, device=device)
     series = sum(math.tanh(n * math.pi * a / (2 * b)) / n**5 for n in range(1, 40, 2))
     K = b**2 / 12.0 * (1.0 - 192.0 * b / (math.pi**5 * a) * series) * a / (a + 2) * vox**2
     assert r.K_m2 == pytest.approx(K, rel=0.02)
@@ -304,7 +304,7 @@ def _plane_k(sim, planes, fit):
     return float(np.mean(flux)) / float(np.mean(rho[z_a:z_b + 1])) / drho * (z_b - z_a)
 
 
-def test_voxelised_packing_image_against_the_grain_path(tmp_path):
+def test_voxelised_packing_image_against_the_grain_path(tmp_path, device):
     """A packing run through the grain path (particles.source = "file", fluid.solid_boundary = "bounce_back",
     8 cells/d) and its solid nodes (sim.solid_links.solid, the bed without the z buffers) run as an image
     (voxel = the bed's Δx, same buffers, lateral periodic, τ, gradient): the same lattice, so the same
@@ -332,7 +332,7 @@ def test_voxelised_packing_image_against_the_grain_path(tmp_path):
                                     "domain.buffer_cells=2"] + [f"run.{k}={v}" for k, v in run.items()])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        bed = Simulation(bed_sc, device="cpu")
+        bed = Simulation(bed_sc, device=device)
         rb = bed.run()
     buf = bed_sc.domain.buffer_cells
     solid = bed.solid_links.solid
@@ -341,7 +341,7 @@ def test_voxelised_packing_image_against_the_grain_path(tmp_path):
     img_sc = image_scene(bed.units.dx, fluid={"kinematic_viscosity_m2_s": f.kinematic_viscosity_m2_s,
                                               "density_kg_m3": f.density_kg_m3},
                          flow={"hydraulic_gradient": bed_sc.flow.gradients[0]}, domain={"buffer_cells": buf}, run=run)
-    img, ri = run_image(img_sc, solid[buf:-buf])
+    img, ri = run_image(img_sc, solid[buf:-buf], device=device)
     assert rb.converged and ri.converged
     assert img.shape == bed.shape and (img.rho_low, img.rho_high) == (bed.rho_low, bed.rho_high)
     assert np.array_equal(np.asarray(img.solid_fraction) > 0.5, solid)  # the same lattice
@@ -359,7 +359,7 @@ def test_voxelised_packing_image_against_the_grain_path(tmp_path):
 
 
 # ----------------------------------------------------------------------------- TIFF input
-def test_tiff_stack_and_folder_of_slices_read_like_the_npy(tmp_path, monkeypatch):
+def test_tiff_stack_and_folder_of_slices_read_like_the_npy(tmp_path, monkeypatch, device):
     """A multi-page TIFF and a folder of 2-D TIFF slices (natural name order: slice_2 before slice_10)
     give the same image and the same run as the .npy of the array; a folder with a slice of another
     shape, a folder read as another format, or a TIFF without tifffile is refused naming the file
@@ -386,7 +386,7 @@ def test_tiff_stack_and_folder_of_slices_read_like_the_npy(tmp_path, monkeypatch
         p = scenes[name].image
         assert im.image_file_shape(p) == (12, 7, 5)
         assert np.array_equal(im.read_image_array(p.file, p.format, p.shape, p.dtype, p.byte_order, p.npz_key), img)
-    (_, a), (_, b) = run_image(scenes["img.npy"], None), run_image(scenes["slices"], None)
+    (_, a), (_, b) = run_image(scenes["img.npy"], None, device=device), run_image(scenes["slices"], None, device=device)
     assert a.porosity == b.porosity and a.k_m_s == b.k_m_s
     tifffile.imwrite(tmp_path / "slices" / "slice_12.tif", np.zeros((7, 6), dtype=np.uint16))
     with pytest.raises(SceneError, match="slice_12.tif"):
@@ -406,13 +406,13 @@ def _slot(H=10, n_flow=16, n_other=4, wall=1):
     return img
 
 
-def test_refined_slot_keeps_poiseuille():
+def test_refined_slot_keeps_poiseuille(device):
     """A slot whose walls lie on voxel faces, refined to 2³ cells a voxel: the same slot, for which the
     half-way walls are exact, so K = h²/12 · h/H as at one cell a voxel; Δx, the buffers (the same
     length in metres) and the planes are the bookkeeping checked."""
     img = _slot(H=12, n_flow=48, wall=2)  # long enough that the planes leave the entrance flow out
     vox, h = 1e-5, 8
-    sim, r = run_image(image_scene(vox, image={"cells_per_voxel": 2}), img)
+    sim, r = run_image(image_scene(vox, image={"cells_per_voxel": 2}), img, device=device)
     assert r.K_m2 == pytest.approx((h * vox) ** 2 / 12.0 * h / 12, rel=0.01)
     info = r.extra["image"]
     assert info["lattice_dx_m"] == pytest.approx(vox / 2)
@@ -420,20 +420,20 @@ def test_refined_slot_keeps_poiseuille():
     assert sim.planes == (4 + 2 * 8, 4 + 2 * 40)  # twice the one-cell-a-voxel planes (2 + 8, 2 + 40)
 
 
-def test_coarsened_slot_is_the_coarse_image():
+def test_coarsened_slot_is_the_coarse_image(device):
     """2³ voxels a cell: the lattice, Δx and k are those of the image drawn at the coarse voxels."""
     vox = 1e-5
-    _, fine = run_image(image_scene(vox, image={"voxels_per_cell": 2}), _slot(H=12, n_flow=48, wall=2))
-    sim, coarse = run_image(image_scene(2 * vox), _slot(H=6, n_flow=24, wall=1))
+    _, fine = run_image(image_scene(vox, image={"voxels_per_cell": 2}), _slot(H=12, n_flow=48, wall=2), device=device)
+    sim, coarse = run_image(image_scene(2 * vox), _slot(H=6, n_flow=24, wall=1), device=device)
     assert fine.extra["image"]["lattice_dx_m"] == pytest.approx(2 * vox)
     assert fine.k_m_s == pytest.approx(coarse.k_m_s, rel=1e-5)  # (the steady test stops them apart)
     assert fine.extra["image"]["lattice_porosity"] == pytest.approx(4 / 6)
 
 
-def test_coarsened_image_crops_and_reports():
+def test_coarsened_image_crops_and_reports(device):
     img = _slot(H=12, n_flow=25, wall=2)  # 25 layers: one cropped at v = 2
     sim, r = run_image(image_scene(1e-5, image={"voxels_per_cell": 2}, run={"max_steps": 200, "min_steps": 100}),
-                       img)
+                       img, device=device)
     assert r.extra["image"]["cropped_voxels_xyz"] == [0, 0, 1]
     assert sim.shape[2] == 12 + 2 * 2
 
@@ -449,7 +449,7 @@ def test_image_resampling_keys_are_checked():
         image_scene(1e-5, run={"resolutions": [1, 2]}, image={"tensor": True})
 
 
-def test_image_ladder_extrapolates_the_voxel_geometry(tmp_path):
+def test_image_ladder_extrapolates_the_voxel_geometry(tmp_path, device):
     """A simple cubic array of voxel spheres (d = 4 voxels) run at 1, 2 and 3 cells per voxel: the
     ladder's rows are cells per voxel, each finer level starts from the coarser one's flow, and the
     extrapolated k lies beyond the finest level on the side the levels move to."""
@@ -459,7 +459,7 @@ def test_image_ladder_extrapolates_the_voxel_geometry(tmp_path):
     np.save(tmp_path / "sc.npy", img)
     sc = image_scene(1e-5, image={"file": str(tmp_path / "sc.npy")},
                      run={"resolutions": [1, 2, 3], "convergence_tol": 1e-3, "min_steps": 200, "check_interval": 100})
-    res, _ = run_ladder(sc, tmp_path / "out", device="cpu", progress=False)
+    res, _ = run_ladder(sc, tmp_path / "out", device=device, progress=False)
     lad = res.extra["ladder"]
     rows = lad["levels"]
     assert [r["cells_per_voxel"] for r in rows] == [1, 2, 3] and "cells_per_diameter" not in rows[0]
@@ -475,18 +475,18 @@ def test_image_ladder_extrapolates_the_voxel_geometry(tmp_path):
 
 
 # ----------------------------------------------------------------------------- grey levels: partially saturated cells
-def test_grey_binary_image_is_the_labelled_image_with_psm_cells():
+def test_grey_binary_image_is_the_labelled_image_with_psm_cells(device):
     """A grey image of only 0 and 255 is the labelled image: ε is 0 or 1, no partially saturated cell,
     the same k as the bounce-back voxels."""
     img = _slot(H=10, n_flow=16, wall=1)
-    _, lab = run_image(image_scene(1e-5), img)
-    sim, grey = run_image(image_scene(1e-5, image={"grey": True, "grey_range": [0, 255]}), img * 255)
+    _, lab = run_image(image_scene(1e-5), img, device=device)
+    sim, grey = run_image(image_scene(1e-5, image={"grey": True, "grey_range": [0, 255]}), img * 255, device=device)
     assert grey.k_m_s == pytest.approx(lab.k_m_s, rel=1e-4)
     assert grey.extra["image"]["partially_saturated_cells"] == 0
     assert grey.extra["image"]["solid_boundary"].startswith("psm")
 
 
-def test_grey_walls_narrow_the_slot_like_psm():
+def test_grey_walls_narrow_the_slot_like_psm(device):
     """Walls of a slot drawn with a grey rim (ε = ½ in the layer beside each wall): the slot is
     narrower than the all-pore one and wider than with solid rims; k lies between the two labelled
     slots' and the porosity counts half of each rim."""
@@ -496,19 +496,19 @@ def test_grey_walls_narrow_the_slot_like_psm():
     grey = sharp_wide.astype(np.float32) * 200
     grey[:, 1, :] = 100
     grey[:, H - 2, :] = 100
-    _, kw = run_image(image_scene(1e-5), sharp_wide)
-    _, kn = run_image(image_scene(1e-5), sharp_narrow)
-    sim, kg = run_image(image_scene(1e-5, image={"grey": True, "grey_range": [0, 200]}), grey)
+    _, kw = run_image(image_scene(1e-5), sharp_wide, device=device)
+    _, kn = run_image(image_scene(1e-5), sharp_narrow, device=device)
+    sim, kg = run_image(image_scene(1e-5, image={"grey": True, "grey_range": [0, 200]}), grey, device=device)
     assert kn.k_m_s < kg.k_m_s < kw.k_m_s
     assert kg.porosity == pytest.approx(1.0 - (2 + 2 * 0.5) / H, rel=1e-6)
     assert kg.extra["image"]["partially_saturated_cells"] == 2 * 24 * 4
 
 
-def test_grey_coarsening_averages_the_solid_fraction():
+def test_grey_coarsening_averages_the_solid_fraction(device):
     """A labelled slot coarsened as grey levels (2³ voxels a cell): a wall 3 voxels thick becomes one
     solid cell and one cell of ε = ½; the porosity is the voxels'."""
     img = _slot(H=12, n_flow=24, wall=3)
-    sim, r = run_image(image_scene(1e-5, image={"grey": True, "grey_range": [0, 1], "voxels_per_cell": 2}), img)
+    sim, r = run_image(image_scene(1e-5, image={"grey": True, "grey_range": [0, 1], "voxels_per_cell": 2}), img, device=device)
     eps = sim.solid_fraction[sim.planes[0], :, 0]
     assert np.allclose(eps, [1.0, 0.5, 0.0, 0.0, 0.5, 1.0])
     assert r.porosity == pytest.approx(0.5)
@@ -524,7 +524,7 @@ def test_grey_keys_are_checked():
 
 
 @pytest.mark.parametrize("periodic", [False, True])
-def test_device_flood_fill_matches_the_numpy_one(periodic):
+def test_device_flood_fill_matches_the_numpy_one(periodic, device):
     """The in-place sweeps on the device (kernels/flood.py) reach exactly the voxels the numpy dilation
     does: random pore spaces, and a serpentine channel whose path turns back against each sweep."""
     rng = np.random.default_rng(4)
@@ -533,7 +533,7 @@ def test_device_flood_fill_matches_the_numpy_one(periodic):
         seed = np.zeros_like(pore)
         seed[0] = True
         ref = flood_fill(pore, seed, periodic)
-        got = flood_fill(pore, seed, periodic, device="cpu")
+        got = flood_fill(pore, seed, periodic, device=device)
         assert np.array_equal(got, ref), trial
     snake = np.zeros((12, 9, 3), dtype=bool)  # rows along y joined at alternate ends: against every sweep
     for z in range(0, 12, 2):
@@ -543,12 +543,12 @@ def test_device_flood_fill_matches_the_numpy_one(periodic):
     seed = np.zeros_like(snake)
     seed[0] = True
     ref = flood_fill(snake, seed, periodic)
-    assert np.array_equal(flood_fill(snake, seed, periodic, device="cpu"), ref)
-    connected, _ = percolating_pores(~snake, periodic, device="cpu")
+    assert np.array_equal(flood_fill(snake, seed, periodic, device=device), ref)
+    connected, _ = percolating_pores(~snake, periodic, device=device)
     assert np.array_equal(connected, percolating_pores(~snake, periodic)[0])
 
 
-def test_inclined_stripes_give_a_full_symmetric_tensor():
+def test_inclined_stripes_give_a_full_symmetric_tensor(device):
     """Slabs 4 voxels thick inclined at 45° in the xy plane (solid and pore alternating along x + y,
     uniform along z): the tensor has large off-diagonals K_xy = K_yx (the flow driven along x runs
     along the slabs, sideways), its symmetry error is far below the issue's 2 % on this converged run
@@ -559,7 +559,7 @@ def test_inclined_stripes_give_a_full_symmetric_tensor():
     img = (((x + y) // w) % 2 == 1).astype(np.uint8)
     sc = image_scene(1e-5, image={"tensor": True}, run={"convergence_tol": 1e-5, "max_steps": 60000,
                                                         "min_steps": 2000})
-    _, r = run_image(sc, img)
+    _, r = run_image(sc, img, device=device)
     k = np.asarray(r.extra["k_tensor_m_s"])
     t = r.extra["tensor"]
     assert k[0, 1] < -0.9 * k[0, 0] and k[1, 0] < -0.9 * k[0, 0]
@@ -598,27 +598,27 @@ def periodic_overlapping_spheres(L, d, count, seed):
     return img.astype(np.uint8)
 
 
-def test_body_force_image_is_the_periodic_array():
+def test_body_force_image_is_the_periodic_array(device):
     """flow.driver = "body_force": the image of one voxel sphere is the periodic cube itself (no buffers,
     no faces), so its K is the hand-built periodic flow's (the test above) to the convergence tolerance."""
     d, L = 8, 11
     _, ball = sc_array_image(d, L, 1)
     vox = 1e-4 / d
-    sim, r = run_image(image_scene(vox, flow={"driver": "body_force"}), ball.astype(np.uint8))
+    sim, r = run_image(image_scene(vox, flow={"driver": "body_force"}), ball.astype(np.uint8), device=device)
     assert sim.shape == (L, L, L) and sim.planes is None
     info = r.extra["image"]
     assert info["buffer_cells"] == 0 and info["drive"].startswith("body force, periodic along every axis")
-    assert r.K_m2 == pytest.approx(periodic_body_force_K(ball, vox, 1e-7), rel=2e-3)
+    assert r.K_m2 == pytest.approx(periodic_body_force_K(ball, vox, 1e-7, device=device), rel=2e-3)
 
 
-def test_body_force_tensor_of_a_periodic_sample_is_symmetric():
+def test_body_force_tensor_of_a_periodic_sample_is_symmetric(device):
     """A periodic random sample of overlapping spheres driven by a body force along x, y and z: the full
     tensor with off-diagonals of the size of the small sample's anisotropy, and symmetric to far below the
     issue's 2 % (measured 1e-5 on 32³; the pressure faces give 12 % on 64³, the faces not being a periodic
     medium's)."""
     img = periodic_overlapping_spheres(16, 6.0, 14, 3)
     sc = image_scene(1e-5, image={"tensor": True}, flow={"driver": "body_force"})
-    _, r = run_image(sc, img)
+    _, r = run_image(sc, img, device=device)
     t = r.extra["tensor"]
     K = np.asarray(t["K_tensor_m2"])
     assert np.all(np.diag(K) > 0)
@@ -628,7 +628,7 @@ def test_body_force_tensor_of_a_periodic_sample_is_symmetric():
     assert t["drive"].startswith("body force")
 
 
-def test_mirror_makes_a_sample_periodic_along_the_flow():
+def test_mirror_makes_a_sample_periodic_along_the_flow(device):
     """image.mirror: a slot of constant width is its own mirror, so its K is the unmirrored one, on a lattice
     twice as long; on a cropped sample (faces that do not match) each run's mirror makes the tensor's
     off-diagonals vanish by symmetry, and they are not reported as a symmetry check."""
@@ -636,8 +636,8 @@ def test_mirror_makes_a_sample_periodic_along_the_flow():
     slot = np.zeros((n, H, 4), dtype=np.uint8)
     slot[:, 0, :] = slot[:, -1, :] = 1
     base = dict(flow={"driver": "body_force"})
-    _, plain = run_image(image_scene(1e-5, **base), slot)
-    sim, mirrored = run_image(image_scene(1e-5, image={"mirror": True}, **base), slot)
+    _, plain = run_image(image_scene(1e-5, **base), slot, device=device)
+    sim, mirrored = run_image(image_scene(1e-5, image={"mirror": True}, **base), slot, device=device)
     assert sim.shape == (4, H, 2 * n) and mirrored.extra["image"]["mirrored"]
     assert mirrored.K_m2 == pytest.approx(plain.K_m2, rel=1e-4)
     h = H - 2
@@ -645,31 +645,31 @@ def test_mirror_makes_a_sample_periodic_along_the_flow():
     ramp = slot.copy()
     for z in range(n):
         ramp[z, 1:1 + z // 3, :] = 1  # the lower wall rises along z: not its own mirror
-    _, r = run_image(image_scene(1e-5, image={"mirror": True}, run={"convergence_tol": 1e-7}, **base), ramp)
+    _, r = run_image(image_scene(1e-5, image={"mirror": True}, run={"convergence_tol": 1e-7}, **base), ramp, device=device)
     both = np.concatenate([ramp, ramp[::-1]]).astype(bool)
-    assert r.K_m2 == pytest.approx(periodic_body_force_K(both, 1e-5, 1e-7), rel=2e-3)  # the ramp and its mirror
-    assert r.K_m2 != pytest.approx(periodic_body_force_K(np.concatenate([ramp, ramp]).astype(bool), 1e-5, 1e-7),
+    assert r.K_m2 == pytest.approx(periodic_body_force_K(both, 1e-5, 1e-7, device=device), rel=2e-3)  # the ramp and its mirror
+    assert r.K_m2 != pytest.approx(periodic_body_force_K(np.concatenate([ramp, ramp]).astype(bool), 1e-5, 1e-7, device=device),
                                    rel=0.01)  # not the ramp twice
     cut = periodic_overlapping_spheres(20, 6.0, 24, 5)[:14, :14, :14]  # a crop: its faces do not match
     sc = image_scene(1e-5, image={"mirror": True, "tensor": True}, **base)
-    _, r = run_image(sc, cut)
+    _, r = run_image(sc, cut, device=device)
     t = r.extra["tensor"]
     K = np.asarray(t["K_tensor_m2"])
     assert t["symmetry_error"] is None and "mirror" in t["note"]
     assert np.all(np.diag(K) > 0)
     assert max(abs(K[a, b]) for a in range(3) for b in range(3) if a != b) < 1e-4 * np.mean(np.diag(K))
-    _, r0 = run_image(image_scene(1e-5, image={"tensor": True}, **base), cut)  # unmirrored: faces joined as they are
+    _, r0 = run_image(image_scene(1e-5, image={"tensor": True}, **base), cut, device=device)  # unmirrored: faces joined as they are
     K0 = np.asarray(r0.extra["tensor"]["K_tensor_m2"])
     assert max(abs(K0[a, b]) for a in range(3) for b in range(3) if a != b) > 1e-2 * np.mean(np.diag(K0))
 
 
-def test_body_force_image_keys_and_percolation_are_checked():
+def test_body_force_image_keys_and_percolation_are_checked(device):
     with pytest.raises(SceneError, match="image.mirror .*flow.driver = 'body_force'"):
         image_scene(1e-5, image={"mirror": True})
     img = np.zeros((12, 6, 6), dtype=np.uint8)
     img[6] = 1  # a solid layer across the flow: no path through the periodic sample
     with pytest.raises(SceneError, match="crosses the periodic sample"):
-        run_image(image_scene(1e-5, flow={"driver": "body_force"}), img)
+        run_image(image_scene(1e-5, flow={"driver": "body_force"}), img, device=device)
 
 
 def test_body_force_image_memory_plan_has_no_buffers():
@@ -680,7 +680,7 @@ def test_body_force_image_memory_plan_has_no_buffers():
         assert plan_memory(sc, device_info=(24 * 2**30, "cpu", False)).levels[0].shape == (32, 32, nz)
 
 
-def test_body_force_warns_when_the_faces_along_the_flow_do_not_match():
+def test_body_force_warns_when_the_faces_along_the_flow_do_not_match(device):
     """A cut from a larger periodic sample has faces as unrelated as two distant layers: the body-force run
     warns and names image.mirror; the periodic sample itself, or the mirrored cut, runs without it."""
     from warp_lbmdem.image import face_mismatch
@@ -691,10 +691,10 @@ def test_body_force_warns_when_the_faces_along_the_flow_do_not_match():
     assert face_mismatch(whole)[0] < 2 * face_mismatch(whole)[1]
     sc = image_scene(1e-5, flow={"driver": "body_force"})
     with pytest.warns(UserWarning, match="image.mirror = true"):
-        sim = Simulation(sc, device="cpu", image=cut)
+        sim = Simulation(sc, device=device, image=cut)
     faces = sim.image_info["faces_along_the_flow"]
     assert faces["changed_across_the_periodic_boundary"] > 2 * faces["changed_between_layers_inside"]
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        Simulation(sc, device="cpu", image=whole)
-        Simulation(image_scene(1e-5, flow={"driver": "body_force"}, image={"mirror": True}), device="cpu", image=cut)
+        Simulation(sc, device=device, image=whole)
+        Simulation(image_scene(1e-5, flow={"driver": "body_force"}, image={"mirror": True}), device=device, image=cut)

@@ -78,8 +78,8 @@ def test_trt_permeability_independent_of_tau_bgk_not():
 
 # --- conservation ------------------------------------------------------------------------
 @pytest.mark.parametrize("precision,tol", [("fp32", 1e-6), ("fp64", 1e-12)])
-def test_mass_conservation_closed_box(precision, tol):
-    r = flows.mass_conservation_closed_box(precision=precision, n=12, steps=1000, device="cpu")
+def test_mass_conservation_closed_box(precision, tol, device):
+    r = flows.mass_conservation_closed_box(precision=precision, n=12, steps=1000, device=device)
     assert r["rel_drift"] < tol
 
 
@@ -88,7 +88,8 @@ def test_mass_conservation_closed_box(precision, tol):
 def test_slab_launch_bit_identical(precision):
     n = 10
     solid = flows.sphere_mask(n, 3.0)
-    m = FluidModel(shape=(n, n, n), tau=0.9, precision=precision, solid=solid, body_force=(1e-5, 0, 0), device="cpu")
+    m = FluidModel(shape=(n, n, n), tau=0.9, precision=precision, solid=solid, body_force=(1e-5, 0, 0),
+                   device="cpu")  # the slabs are CPU threads: this test is the CPU's own
     rng = np.random.default_rng(2)
     u0 = rng.uniform(-0.01, 0.01, size=(n, n, n, 3))
     results = []
@@ -102,7 +103,7 @@ def test_slab_launch_bit_identical(precision):
 
 
 @pytest.mark.parametrize("precision", ["fp32", "fp16", "fp64"])
-def test_bounce_slots_match_the_pulled_bounce_back(precision):
+def test_bounce_slots_match_the_pulled_bounce_back(precision, device):
     """Fixed solids: a population heading into a solid node is stored in that node's slot, where the
     next step's pull reads its bounce-back (FluidSolver(bounce_slots=True), an option) instead of the
     pull choosing the cell's own opposite population by the link mask.  Both give the fluid cells'
@@ -118,7 +119,7 @@ def test_bounce_slots_match_the_pulled_bounce_back(precision):
     def run(bounce_slots, prime=True, poke=False):
         m = FluidModel(shape=(n, n, n), tau=0.9, precision=precision, solid=solid, periodic=(True, False, False),
                        bc_axis=2, bc_low="pressure", bc_high="pressure", rho_low=1.003, rho_high=0.997,
-                       body_force=(1e-5, 0, 0), device="cpu")
+                       body_force=(1e-5, 0, 0), device=device)
         s = FluidSolver(m, threads=2, bounce_slots=bounce_slots)
         a, b = m.state(u=u0), m.state()
         if not prime:
@@ -146,7 +147,7 @@ def test_bounce_slots_match_the_pulled_bounce_back(precision):
 
 
 @pytest.mark.parametrize("precision", ["fp32", "fp16", "fp64"])
-def test_fluid_storage_matches_the_lattice_storage(precision):
+def test_fluid_storage_matches_the_lattice_storage(precision, device):
     """FluidModel(storage="fluid") keeps the populations of the fluid cells only (FluidLayout: column
     r = the r-th fluid cell), finding each pulled node's column from per-row bitmask words.  Over
     a sphere, a solid slab across the periodic x boundary, walls on y (or x), pressure faces on z, a
@@ -170,7 +171,7 @@ def test_fluid_storage_matches_the_lattice_storage(precision):
         def run(storage, threads):
             m = FluidModel(shape=(nx, n, n), tau=0.9, precision=precision, solid=solid, periodic=periodic,
                            bc_axis=2, bc_low="pressure", bc_high="pressure", rho_low=1.003, rho_high=0.997,
-                           body_force=(1e-5, 0, 0), device="cpu", storage=storage)
+                           body_force=(1e-5, 0, 0), device=device, storage=storage)
             s = FluidSolver(m, threads=threads)
             a, b = m.state(u=u0), m.state()
             for i in range(20):
@@ -198,7 +199,7 @@ def test_fluid_storage_matches_the_lattice_storage(precision):
     np.testing.assert_array_equal(other.f.numpy(), flu.f.numpy())
 
 
-def test_fluid_layout_columns_and_bad_storage():
+def test_fluid_layout_columns_and_bad_storage(device):
     """The layout's row words give each fluid cell its column (rank in lattice order) and say which
     cells are solid, on a row longer than one 32-bit word (the last word part padding); a model
     without fixed solids, or with moving ones, has no fluid storage."""
@@ -209,7 +210,7 @@ def test_fluid_layout_columns_and_bad_storage():
     solid = rng.random((3, 4, 70)) < 0.4
     flat = solid.reshape(-1)
     ranks = np.cumsum(~flat) - 1
-    lay = lbm.FluidLayout(solid, "cpu")
+    lay = lbm.FluidLayout(solid, device)
     assert lay.words == 3 and lay.count == int((~solid).sum())
     words = lay.row_words.numpy()
     cells = list(rng.integers(0, solid.size, size=300)) + [np.ravel_multi_index((1, 2, x), solid.shape)
@@ -226,15 +227,15 @@ def test_fluid_layout_columns_and_bad_storage():
             assert prefix + bin(mask & ((1 << (x % 32)) - 1)).count("1") == ranks[cell]
             assert lay.cells_numpy[ranks[cell]] == cell
     with pytest.raises(SceneError, match="fixed solid flags"):
-        FluidSolver(FluidModel(shape=(8, 8, 8), storage="fluid", device="cpu"))
+        FluidSolver(FluidModel(shape=(8, 8, 8), storage="fluid", device=device))
     with pytest.raises(SceneError, match="moving_solids"):
-        FluidModel(shape=(8, 8, 8), storage="fluid", psm=True, moving_solids=True, device="cpu")
+        FluidModel(shape=(8, 8, 8), storage="fluid", psm=True, moving_solids=True, device=device)
     with pytest.raises(SceneError, match="storage must be one of"):
-        FluidModel(shape=(8, 8, 8), storage="sparse", device="cpu")
+        FluidModel(shape=(8, 8, 8), storage="sparse", device=device)
 
 
 @pytest.mark.parametrize("precision", ["fp32", "fp16"])
-def test_flat_index_matches_the_2d_index(monkeypatch, precision):
+def test_flat_index_matches_the_2d_index(monkeypatch, precision, device):
     """Lattices of 2^31 / 19 cells or more address populations through Warp's 2-D index
     (StepConfig.flat_index off); on a small lattice both paths give the same populations bit for
     bit, here with solids, a body force and pressure faces."""
@@ -244,7 +245,7 @@ def test_flat_index_matches_the_2d_index(monkeypatch, precision):
     def run():
         m = FluidModel(shape=(n, n, n), tau=0.9, precision=precision, solid=solid, periodic=(True, True, False),
                        bc_axis=2, bc_low="pressure", bc_high="pressure", rho_low=1.003, rho_high=0.997,
-                       body_force=(1e-5, 0, 0), device="cpu")
+                       body_force=(1e-5, 0, 0), device=device)
         s = FluidSolver(m, threads=1)
         out = s.run(m.state(), m.state(), 25)
         f = out.f.numpy().copy()
@@ -263,13 +264,14 @@ def test_flat_index_matches_the_2d_index(monkeypatch, precision):
 
 @pytest.mark.parametrize("cfg", [dict(psm=True), dict(psm=True, moving_solid=True),
                                  dict(psm=True, fixed_grains=True, exchange=False, solid=True, mask=True)])
-def test_fp16_kernel_builds_with_grains(cfg):
+def test_fp16_kernel_builds_with_grains(cfg, device):
     """fp16 storage with partially saturated cells of moving, spinning and fixed grains compiles (a
     name shared by the rounding and the grain-velocity code once broke the moving configurations)."""
     from warp_lbmdem.kernels.collide_stream import StepConfig
 
     kernel = make_step_kernel(StepConfig(precision="fp16", **cfg))
-    kernel.module.load(wp.get_device("cpu"))
+    exe = kernel.module.load(wp.get_device(device))
+    assert exe is not None and exe.get_kernel_hooks(kernel).forward  # compiled, with an entry point
 
 
 # --- stability at the extremes -----------------------------------------------------------
@@ -286,9 +288,9 @@ def test_poiseuille_extreme_tau_accurate_or_loud(tau):
 
 
 @pytest.mark.parametrize("tau", [0.5, 0.4, 0.0, -1.0])
-def test_tau_at_or_below_half_rejected_before_any_step(tau):
+def test_tau_at_or_below_half_rejected_before_any_step(tau, device):
     with pytest.raises(StabilityError, match="tau"):
-        FluidModel(shape=(4, 4, 4), tau=tau, device="cpu")
+        FluidModel(shape=(4, 4, 4), tau=tau, device=device)
     with pytest.raises(StabilityError, match="tau"):
         LatticeUnits.from_grain(1e-3, 10, tau=tau)
 
@@ -303,17 +305,17 @@ def test_mach_0_2_flow_raises():
         units.check_mach(0.07 * units.velocity_scale / math.sqrt(3))
 
 
-def test_guard_catches_runaway_velocity_with_step_and_cell():
+def test_guard_catches_runaway_velocity_with_step_and_cell(device):
     # a body force far too large: the velocity passes Ma 0.3 and the guard must stop the run
-    m = FluidModel(shape=(4, 8, 1), tau=0.8, periodic=(True, False, True), body_force=(5e-3, 0, 0), device="cpu")
+    m = FluidModel(shape=(4, 8, 1), tau=0.8, periodic=(True, False, True), body_force=(5e-3, 0, 0), device=device)
     s = FluidSolver(m)
     with pytest.raises(StabilityError) as ei:
         s.run(m.state(), m.state(), 20000, check_interval=50)
     assert ei.value.step is not None and ei.value.cell is not None
 
 
-def test_guard_catches_nan():
-    m = FluidModel(shape=(6, 6, 6), tau=0.8, device="cpu")
+def test_guard_catches_nan(device):
+    m = FluidModel(shape=(6, 6, 6), tau=0.8, device=device)
     s = FluidSolver(m)
     a = m.state()
     f = a.f.numpy()
@@ -334,9 +336,9 @@ def test_units_conversion_roundtrip():
     assert u.density_difference_for_pressure(u.pressure_scale) == pytest.approx(3.0)
 
 
-def test_changed_parameters_take_effect_between_steps():
+def test_changed_parameters_take_effect_between_steps(device):
     # the solver reuses recorded launches: a body force changed between steps must be used
-    m = FluidModel(shape=(2, 8, 1), tau=1.0, periodic=(True, False, True), body_force=(1e-6, 0, 0), device="cpu")
+    m = FluidModel(shape=(2, 8, 1), tau=1.0, periodic=(True, False, True), body_force=(1e-6, 0, 0), device=device)
     s = FluidSolver(m)
     a, b = m.state(), m.state()
     out = s.run(a, b, 3000)

@@ -3,6 +3,7 @@ a folder that fails mid-run ends with a message (exit 1), its checkpoints intact
 
 import os
 import stat
+from pathlib import Path
 
 import pytest
 
@@ -57,16 +58,30 @@ def test_resume_of_a_folder_that_does_not_exist(tmp_path, capsys):
     assert not (tmp_path / "nothing").exists()
 
 
-@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="needs POSIX permissions as a non-root user")
+def _unwritable_folder(tmp_path):
+    """An existing folder in which this user cannot create anything: a folder without write permission; as
+    root, whom permissions do not stop (CI runs as root), the proc file system's root, where nobody can."""
+    if os.name == "posix" and os.geteuid() != 0:
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(stat.S_IRUSR | stat.S_IXUSR)
+        return ro
+    proc = Path("/proc")
+    if not proc.is_dir():
+        pytest.fail("running as root (or not on POSIX) needs /proc as the folder nobody can write into")
+    return proc
+
+
 def test_out_in_a_read_only_folder(tmp_path, capsys):
-    ro = tmp_path / "ro"
-    ro.mkdir()
-    ro.chmod(stat.S_IRUSR | stat.S_IXUSR)
+    ro = _unwritable_folder(tmp_path)
     try:
-        assert _run(ro / "run") == 2
-        assert "cannot write the run folder" in capsys.readouterr().err
+        assert _run(ro / "lbmdem-run") == 2
+        err = capsys.readouterr().err
+        assert "cannot write the run folder" in err and "lbmdem-run" in err
+        assert not (ro / "lbmdem-run").exists()
     finally:
-        ro.chmod(stat.S_IRWXU)
+        if ro != Path("/proc"):
+            ro.chmod(stat.S_IRWXU)
 
 
 def test_folder_failing_mid_run_ends_with_a_message(tmp_path, capsys, monkeypatch):

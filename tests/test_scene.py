@@ -245,9 +245,25 @@ def test_overrides_apply_and_validate():
 
 
 def test_scene_is_frozen():
+    """Every section of a scene, and the scene itself, refuses assignment to its fields (a changed scene is
+    made with with_overrides); the refusal names the field, so a misspelt name does not pass for it."""
+    import dataclasses
+
     s = load_scene("default")
-    with pytest.raises(Exception):
-        s.fluid.tau = 0.9  # type: ignore[misc]
+    sections = [f.name for f in dataclasses.fields(s)]
+    assert {"fluid", "domain", "particles", "flow", "run"} <= set(sections)
+    for name in sections:
+        with pytest.raises(dataclasses.FrozenInstanceError, match=f"cannot assign to field '{name}'"):
+            setattr(s, name, None)
+    for name in ("fluid", "domain", "particles", "flow", "run"):
+        section = getattr(s, name)
+        assert dataclasses.is_dataclass(section)
+        for field in dataclasses.fields(section):
+            before = getattr(section, field.name)
+            with pytest.raises(dataclasses.FrozenInstanceError, match=f"cannot assign to field '{field.name}'"):
+                setattr(section, field.name, before)
+            assert getattr(section, field.name) is before
+    assert s.fluid.tau != 0.9 and s.with_overrides({"fluid.tau": 0.9}).fluid.tau == 0.9
 
 
 def test_reference_markdown_lists_every_key():

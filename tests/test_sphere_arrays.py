@@ -14,19 +14,19 @@ QUICK = ["domain.cells_per_diameter=8", "run.max_steps=4000", "run.min_steps=400
          "fluid.tau=1.0", "run.output_frames=0"]
 
 
-def _run(arrangement, phi, extra=()):
+def _run(arrangement, phi, extra=(), *, device):
     sc = load_scene("sphere_array_sc", QUICK + [f"particles.arrangement={arrangement!r}",
                                                 f"particles.solid_fraction={phi}"] + list(extra))
-    sim = Simulation(sc, device="cpu")
+    sim = Simulation(sc, device=device)
     return sim, sim.run()
 
 
 @pytest.mark.parametrize("arrangement", ["bcc", "fcc"])
-def test_cubic_arrays_build_their_spheres_and_report_K(arrangement):
+def test_cubic_arrays_build_their_spheres_and_report_K(arrangement, device):
     """The cube holds 2 (bcc) or 4 (fcc) spheres at their sites, its edge gives the asked φ, and K is the
     drag per sphere: g L³ / (6π ν a k m), the same arithmetic as the simple cubic array's (m = 1)."""
     phi = 0.216
-    sim, res = _run(arrangement, phi)
+    sim, res = _run(arrangement, phi, device=device)
     m = len(ARRAY_SITES[arrangement])
     a = sim.scene.particles.radius_m
     L = sim.array_cell_m
@@ -44,9 +44,9 @@ def test_cubic_arrays_build_their_spheres_and_report_K(arrangement):
     assert 1.0 < K < 100.0 and res.converged
 
 
-def test_simple_cubic_default_is_unchanged():
+def test_simple_cubic_default_is_unchanged(device):
     """particles.arrangement = "sc" (the default) is the one-sphere cube, whose K follows Zick & Homsy."""
-    sim, res = _run("sc", 0.216)
+    sim, res = _run("sc", 0.216, device=device)
     assert len(sim.grain_radii) == 1 and res.extra["array"]["spheres_per_cell"] == 1
     assert res.extra["array"]["drag_K"] == pytest.approx(drag_coefficient_from_k(sim.scene, res.k_m_s), rel=1e-12)
     assert res.extra["array"]["drag_K"] == pytest.approx(7.442, rel=0.15)  # Zick & Homsy at 8 cells/d, PSM
@@ -62,11 +62,11 @@ def test_arrangement_limits_are_refused():
         load_scene("default", ["particles.arrangement='bcc'"])
 
 
-def test_sites_list_is_the_named_arrangement_bit_for_bit():
+def test_sites_list_is_the_named_arrangement_bit_for_bit(device):
     """particles.arrangement = "sites" with the body-centred sites is the "bcc" array: the same lattice,
     spheres and k."""
-    _, named = _run("bcc", 0.2)
-    _, listed = _run("sites", 0.2, ["particles.sites=[[0.25, 0.25, 0.25], [0.75, 0.75, 0.75]]"])
+    _, named = _run("bcc", 0.2, device=device)
+    _, listed = _run("sites", 0.2, ["particles.sites=[[0.25, 0.25, 0.25], [0.75, 0.75, 0.75]]"], device=device)
     assert listed.k_m_s == named.k_m_s
     assert listed.extra["array"]["spheres_per_cell"] == 2 and listed.extra["array"]["arrangement"] == "sites"
 
@@ -111,12 +111,12 @@ def test_cubic_array_constants_are_the_lattices_madelung_constants():
     assert dilute_array_drag(0.027, "sc") == pytest.approx(2.008, rel=3e-3)
 
 
-def test_dilute_bcc_array_against_the_lattice_sum():
+def test_dilute_bcc_array_against_the_lattice_sum(device):
     """The body-centred array at φ = 0.027 (two spheres of 8 cells/d in a 27³ cube, the interpolated
     boundary): K within 1 % of 1 / (1 − α φ^{1/3} + φ) (measured +0.18 %)."""
     from warp_lbmdem.references import dilute_array_drag
 
     sim, r = _run("bcc", 0.027, ["fluid.solid_boundary='interpolated'", "run.convergence_tol=1e-5",
-                                 "run.max_steps=20000"])
+                                 "run.max_steps=20000"], device=device)
     assert r.converged
     assert r.extra["array"]["drag_K"] == pytest.approx(dilute_array_drag(0.027, "bcc"), rel=0.01)
