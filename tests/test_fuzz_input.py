@@ -5,7 +5,11 @@ stderr; never 1, never a traceback. Scene cases are checked with `lbmdem run --p
 resolved and the run planned, nothing large is allocated); a share of them whose kind is fast
 (poiseuille, sphere_array) also run a few steps, and every packing-file case runs a few steps on a
 coarse lattice. The generator is seeded: a failure names its case, which reproduces alone
-(`pytest tests/test_fuzz_input.py -k "scene_case and 117"`).
+(`pytest tests/test_fuzz_input.py -m "slow or not slow" -k "scene_case and 117"`).
+
+The default run takes a fixed sample of each set that still has every category of its set (every base
+scene, every kind of mutation in every section, every packing defect; see `sampled`); the other cases
+are marked slow (`pytest -m slow tests/test_fuzz_input.py` runs them).
 """
 
 import io
@@ -102,9 +106,12 @@ def _table(doc, sec):
     return doc[sec]
 
 
-def mutate(base, rng):
+def mutate(base, rng, log=None):
+    """1 to 3 mutations of the scene document; ``log`` (a set) collects what kind of mutation of which
+    section each was (the categories the default run's sample covers)."""
     doc = {sec: dict(tab) for sec, tab in base.items()}
     keys = sorted(SCHEMA)
+    log = set() if log is None else log
     for _ in range(rng.randint(1, 3)):
         r = rng.random()
         key = rng.choice(keys)
@@ -112,21 +119,29 @@ def mutate(base, rng):
         f = SCHEMA[key]
         if r < 0.35:
             _table(doc, sec)[name] = rng.choice(WRONG)
+            log |= {("wrong value", sec)}
         elif r < 0.6 and f.type in ("int", "float", "int_list", "float_list", "vec3"):
             _table(doc, sec)[name] = _near_bounds(f, rng)
+            log |= {("near a bound", sec)}
         elif r < 0.7 and f.type == "enum":
             _table(doc, sec)[name] = rng.choice(list(f.choices) + ["nope", "PRESSURE"])
+            log |= {("enum", sec)}
         elif r < 0.8:
             _table(doc, sec).pop(name, None)
+            log |= {("key removed", sec)}
         elif r < 0.85:
             _table(doc, sec)[name + "_typo"] = 1
+            log |= {("misspelt key", sec)}
         elif r < 0.9:
             doc[rng.choice(["flw", "particle", "x"])] = {"a": 1}
+            log |= {("unknown section",)}
         elif r < 0.95:
             _table(doc, "scene")["kind"] = rng.choice(["permeability", "packing", "sphere_array", "poiseuille",
                                                        "settling_sphere", "fluidization"])
+            log |= {("kind changed",)}
         else:
             doc[sec] = rng.choice([3, "text", [1, 2]])
+            log |= {("section not a table", sec)}
     return doc
 
 
@@ -141,13 +156,15 @@ EXTREMES = {"fluid.tau": [0.5000001, 0.51, 3.0, 50.0], "fluid.kinematic_viscosit
             "run.convergence_tol": [1e-300, 1e300]}
 
 
-def plausible(base, rng):
+def plausible(base, rng, log=None):
     """One or two keys at the extremes of (or just inside) their allowed ranges: mostly valid scenes."""
     doc = {sec: dict(tab) for sec, tab in base.items()}
     for key in rng.sample(PLAUSIBLE, rng.randint(1, 2)):
         sec, name = key.split(".", 1)
         f = SCHEMA[key]
         _table(doc, sec)[name] = rng.choice(f.choices) if f.type == "enum" else rng.choice(EXTREMES[key])
+        if log is not None:
+            log.add(("extreme", key))
     return doc
 
 
@@ -167,18 +184,45 @@ def _bases():
 BASE_DOCS = None
 
 
-def scene_case(i):
+def scene_case(i, log=None):
     global BASE_DOCS
     if BASE_DOCS is None:
         BASE_DOCS = _bases()
+    log = set() if log is None else log
     rng = random.Random(1000 + i)
     name = rng.choice(sorted(BASE_DOCS))
+    log.add(("base", name))
     if rng.random() < 0.04:  # not TOML at all / truncated
+        log.add(("not TOML",))
         return name, rng.choice([b"\xff\xfe\x00garbage", b"[fluid\ntau = ", b"tau = 0.8\n[fluid]\ntau = 0.9\n"])
-    doc = mutate(BASE_DOCS[name], rng)
+    doc = mutate(BASE_DOCS[name], rng, log)
     if BASE_DOCS[name].get("particles", {}).get("file"):
         _table(doc, "particles")["file"] = BASE_DOCS[name]["particles"]["file"]
     return name, _toml(doc).encode()
+
+
+def _cover(features):
+    """A deterministic subset of the cases whose categories together are every category of the set:
+    greedy, the case adding the most categories first (the lowest index on a tie)."""
+    need = set().union(*features)
+    chosen = []
+    while need:
+        best = max(range(len(features)), key=lambda i: (len(features[i] & need), -i))
+        chosen.append(best)
+        need -= features[best]
+    return set(chosen)
+
+
+def sampled(n, features_of):
+    """range(n) as parameters: the covering sample runs by default, every other case only under -m slow
+    (the ids stay the case numbers, so `-k "scene_case and 117"` still picks one)."""
+    features = []
+    for i in range(n):
+        log = set()
+        features_of(i, log)
+        features.append(frozenset(log))
+    keep = _cover(features)
+    return [pytest.param(i, id=str(i), marks=() if i in keep else pytest.mark.slow) for i in range(n)]
 
 
 def _check(rc, err, case):
@@ -188,7 +232,7 @@ def _check(rc, err, case):
         assert "lbmdem:" in err and len(err.strip()) > 20, f"{case}: exit {rc} without a message\n{err}"
 
 
-@pytest.mark.parametrize("i", range(N_SCENE_CASES))
+@pytest.mark.parametrize("i", sampled(N_SCENE_CASES, scene_case))
 def test_scene_case_plans_or_exits_2(i, tmp_path, capsys):
     base, text = scene_case(i)
     path = tmp_path / "s.toml"
@@ -199,14 +243,16 @@ def test_scene_case_plans_or_exits_2(i, tmp_path, capsys):
     assert not (tmp_path / "run").exists() or rc == 0  # a refusal writes nothing
 
 
-def _fast_case(i):
+def _fast_case(i, log=None):
     """Scene cases of a fast kind, a few fluid steps each."""
     global BASE_DOCS
     if BASE_DOCS is None:
         BASE_DOCS = _bases()
+    log = set() if log is None else log
     rng = random.Random(5000 + i)
     name = rng.choice(["poiseuille", "sphere_array_sc"])
-    doc = mutate(BASE_DOCS[name], rng) if rng.random() < 0.3 else plausible(BASE_DOCS[name], rng)
+    log.add(("base", name))
+    doc = mutate(BASE_DOCS[name], rng, log) if rng.random() < 0.3 else plausible(BASE_DOCS[name], rng, log)
     run = _table(doc, "run")
     run.update(max_steps=40, min_steps=0, check_interval=20, output_frames=1)
     run.pop("resolutions", None)
@@ -216,7 +262,7 @@ def _fast_case(i):
     return name, _toml(doc).encode()
 
 
-@pytest.mark.parametrize("i", range(N_RUN_CASES))
+@pytest.mark.parametrize("i", sampled(N_RUN_CASES, _fast_case))
 def test_fast_scene_case_runs_or_exits_2_or_3(i, tmp_path, capsys):
     base, text = _fast_case(i)
     path = tmp_path / "s.toml"
@@ -250,9 +296,10 @@ def packing_case(i):
     rng = np.random.default_rng(9000 + i)
     x, r = _bed()
     arrays = {"positions": x.copy(), "radii": r.copy()}
-    if rng.random() < 0.5:
+    boxed = rng.random() < 0.5
+    if boxed:
         arrays.update(box_lo=np.zeros(3), box_hi=np.array([4 * A, 4 * A, 7.5 * A]), periodic=np.array([True, True, False]))
-    labels = []
+    labels = ["box"] if boxed else []
     for _ in range(int(rng.integers(1, 4))):
         d = int(rng.integers(0, 22))
         labels.append(d)
@@ -319,6 +366,10 @@ def packing_case(i):
     return buf.getvalue(), labels
 
 
+def _packing_features(i, log):
+    log.update(packing_case(i)[1])
+
+
 PACK_SCENE = """[scene]
 kind = "permeability"
 [particles]
@@ -335,7 +386,7 @@ output_frames = 0
 """
 
 
-@pytest.mark.parametrize("i", range(N_PACKING_CASES))
+@pytest.mark.parametrize("i", sampled(N_PACKING_CASES, _packing_features))
 def test_packing_case_runs_or_exits_2(i, tmp_path, capsys):
     data, labels = packing_case(i)
     (tmp_path / "bed.npz").write_bytes(data)
