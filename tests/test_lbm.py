@@ -276,15 +276,15 @@ def test_fp16_kernel_builds_with_grains(cfg, device):
 
 # --- stability at the extremes -----------------------------------------------------------
 @pytest.mark.parametrize("tau", [0.5 + 1e-3, 0.51, 0.6, 1.0, 2.0, 5.0, 10.0])
-def test_poiseuille_extreme_tau_accurate_or_loud(tau):
+def test_poiseuille_extreme_tau_is_accurate(tau, device):
+    """TRT (Λ = 3/16 puts the bounce-back walls half-way exactly) stays stable and accurate from τ just above
+    1/2 (ν = 3e-4: the slowest case, about 3e5 steps to steady) to τ = 10: no StabilityError, no
+    ConvergenceError within max_steps, the profile within 0.1 % (measured: about 1e-4 near 1/2)."""
     height = 8 if tau < 0.55 else 16
-    try:
-        r = flows.poiseuille_plane(height=height, tau=tau, collision="trt", precision="fp32", tol=1e-7,
-                                   max_steps=400000)
-    except (StabilityError, flows.ConvergenceError):
-        return  # loud is allowed
+    r = flows.poiseuille_plane(height=height, tau=tau, collision="trt", precision="fp32", tol=1e-7,
+                               max_steps=400000, device=device)
     assert np.all(np.isfinite(r["u"]))
-    assert r["l2"] < 0.01, f"tau={tau}: l2={r['l2']}"
+    assert r["l2"] < 1e-3, f"tau={tau}: l2={r['l2']}"
 
 
 @pytest.mark.parametrize("tau", [0.5, 0.4, 0.0, -1.0])
