@@ -199,7 +199,8 @@ def _pair_forces(x0, x1, periodic, box=(0.0, 0.01), *, device):
 
 def test_periodic_wrap_contact_equals_interior(device):
     d = 2e-3 - 2e-5  # small overlap
-    inner, _ = _pair_forces([0.005 - d / 2, 0.005, 0.005], [0.005 + d / 2, 0.005, 0.005], (False, False, False), device=device)
+    inner, _ = _pair_forces([0.005 - d / 2, 0.005, 0.005], [0.005 + d / 2, 0.005, 0.005], (False, False, False),
+                            device=device)
     # same pair straddling the x = 0 / x = L boundary
     wrapped, st = _pair_forces([0.01 - d / 2, 0.005, 0.005], [d / 2, 0.005, 0.005], (True, False, False), device=device)
     assert np.abs(inner).max() > 0
@@ -210,7 +211,8 @@ def test_periodic_wrap_contact_equals_interior(device):
 
 def test_two_simulations_in_one_process_are_independent(device):
     d = 2e-3 - 2e-5
-    a, _ = _pair_forces([0.005 - d / 2, 0.005, 0.005], [0.005 + d / 2, 0.005, 0.005], (False, False, False), device=device)
+    a, _ = _pair_forces([0.005 - d / 2, 0.005, 0.005], [0.005 + d / 2, 0.005, 0.005], (False, False, False),
+                        device=device)
     mat = Material(E=1e7, nu=0.3, mu=0.5, e=0.5)
     m1 = ParticleModel([1e-3, 1e-3], mat, gravity=NO_G, device=device)
     m2 = ParticleModel([1e-3], Material(E=1e8), walls=[Wall()], gravity=(0, 0, -9.81), device=device)

@@ -508,7 +508,8 @@ def test_grey_coarsening_averages_the_solid_fraction(device):
     """A labelled slot coarsened as grey levels (2³ voxels a cell): a wall 3 voxels thick becomes one
     solid cell and one cell of ε = ½; the porosity is the voxels'."""
     img = _slot(H=12, n_flow=24, wall=3)
-    sim, r = run_image(image_scene(1e-5, image={"grey": True, "grey_range": [0, 1], "voxels_per_cell": 2}), img, device=device)
+    sim, r = run_image(image_scene(1e-5, image={"grey": True, "grey_range": [0, 1], "voxels_per_cell": 2}), img,
+                       device=device)
     eps = sim.solid_fraction[sim.planes[0], :, 0]
     assert np.allclose(eps, [1.0, 0.5, 0.0, 0.0, 0.5, 1.0])
     assert r.porosity == pytest.approx(0.5)
@@ -645,10 +646,13 @@ def test_mirror_makes_a_sample_periodic_along_the_flow(device):
     ramp = slot.copy()
     for z in range(n):
         ramp[z, 1:1 + z // 3, :] = 1  # the lower wall rises along z: not its own mirror
-    _, r = run_image(image_scene(1e-5, image={"mirror": True}, run={"convergence_tol": 1e-7}, **base), ramp, device=device)
+    _, r = run_image(image_scene(1e-5, image={"mirror": True}, run={"convergence_tol": 1e-7}, **base), ramp,
+                     device=device)
     both = np.concatenate([ramp, ramp[::-1]]).astype(bool)
-    assert r.K_m2 == pytest.approx(periodic_body_force_K(both, 1e-5, 1e-7, device=device), rel=2e-3)  # the ramp and its mirror
-    assert r.K_m2 != pytest.approx(periodic_body_force_K(np.concatenate([ramp, ramp]).astype(bool), 1e-5, 1e-7, device=device),
+    # the ramp and its mirror
+    assert r.K_m2 == pytest.approx(periodic_body_force_K(both, 1e-5, 1e-7, device=device), rel=2e-3)
+    assert r.K_m2 != pytest.approx(periodic_body_force_K(np.concatenate([ramp, ramp]).astype(bool), 1e-5, 1e-7,
+                                                         device=device),
                                    rel=0.01)  # not the ramp twice
     cut = periodic_overlapping_spheres(20, 6.0, 24, 5)[:14, :14, :14]  # a crop: its faces do not match
     sc = image_scene(1e-5, image={"mirror": True, "tensor": True}, **base)
@@ -658,7 +662,8 @@ def test_mirror_makes_a_sample_periodic_along_the_flow(device):
     assert t["symmetry_error"] is None and "mirror" in t["note"]
     assert np.all(np.diag(K) > 0)
     assert max(abs(K[a, b]) for a in range(3) for b in range(3) if a != b) < 1e-4 * np.mean(np.diag(K))
-    _, r0 = run_image(image_scene(1e-5, image={"tensor": True}, **base), cut, device=device)  # unmirrored: faces joined as they are
+    # unmirrored: faces joined as they are
+    _, r0 = run_image(image_scene(1e-5, image={"tensor": True}, **base), cut, device=device)
     K0 = np.asarray(r0.extra["tensor"]["K_tensor_m2"])
     assert max(abs(K0[a, b]) for a in range(3) for b in range(3) if a != b) > 1e-2 * np.mean(np.diag(K0))
 
