@@ -282,3 +282,27 @@ def test_benchmark_timing_captures_its_graphs_before_the_clock(device):
     t, replays, stages = _timed_steps(sim, 6)
     assert sim.graph_captures == 2 and len(sim._graphs) == 2
     assert replays == 3 and t > 0.0 and stages["fluid"] > 0.0
+
+
+@pytest.mark.cuda
+def test_cuda_defaults_take_the_graphs_and_the_fluid_cell_launch(device):
+    """On a GPU the defaults are the paths the CPU takes only when asked: a Simulation steps from graphs
+    (use_graphs None), the fixed-solid fluid step launches over the fluid cells only (compact) and in one
+    launch (no CPU slab threads).  The default run gives the host-driven run's k."""
+    from warp_lbmdem.lbm import FluidModel, FluidSolver
+    from warp_lbmdem.scene import load_scene
+    from warp_lbmdem.simulation import Simulation
+
+    ov = ["domain.cells_per_diameter=8", "run.max_steps=120", "run.check_interval=40", "run.min_steps=120"]
+    default = Simulation(load_scene("sphere_array_sc", overrides=ov), device=device)
+    assert default.use_graphs is None and default.graphs_active()
+    r_d = default.run()
+    assert default.graph_replays > 0
+    eager, r_e = _run_sim("sphere_array_sc", ov, graphs=False, device=device)
+    assert eager.graph_replays == 0
+    assert r_d.k_m_s == pytest.approx(r_e.k_m_s, rel=1e-5)
+    solid = np.zeros((8, 8, 8), dtype=bool)
+    solid[2:5, 2:5, 2:5] = True
+    s = FluidSolver(FluidModel(shape=(8, 8, 8), solid=solid, device=device), threads=4)
+    assert s.compact and s.threads == 1
+    s.close()
