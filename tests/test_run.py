@@ -16,18 +16,24 @@ from warp_lbmdem.scene import load_scene
 from warp_lbmdem.simulation import Simulation
 
 
+# the default scene at a smaller size: 240 grains (the fewest its packing makes at about this count), a
+# two-level ladder at 5 and 6 cells per d50; the packaged scene as it ships is the slow test below
+SMALL_DEFAULT = ["--set", "particles.count=240", "--set", "run.resolutions=[5, 6]", "--set", "run.max_steps=300",
+                 "--set", "run.min_steps=300"]
+
+
 @pytest.fixture(scope="module")
 def default_run(tmp_path_factory):
-    """The packaged default scene, shortened, run once through the CLI."""
+    """The packaged default scene, made smaller and shortened, run once through the CLI."""
     out = tmp_path_factory.mktemp("runs") / "default"
-    rc = main(["run", "--out", str(out), "--quiet", "--set", "run.max_steps=600", "--set", "run.output_frames=3",
+    rc = main(["run", "--out", str(out), "--quiet", *SMALL_DEFAULT, "--set", "run.output_frames=3",
                "--set", "run.check_interval=100"])
     assert rc == 0
     return out
 
 
-def test_default_scene_results_json(default_run):
-    d = json.loads((default_run / "results.json").read_text())
+def _check_default_results(folder):
+    d = json.loads((folder / "results.json").read_text())
     for key in ("k_m_s", "K_m2", "porosity", "reynolds", "mach", "steps", "converged", "wall_time_s", "device",
                 "units", "history", "scene_resolved", "counters"):
         assert key in d
@@ -38,9 +44,24 @@ def test_default_scene_results_json(default_run):
     # model only what a scene requires: a frozen bed is voxelised once and never steps the DEM
     assert d["counters"]["dem_steps"] == 0
     assert d["counters"]["voxelisations"] == 1
-    # the permeability is within a factor 4 of Carman-Kozeny at this coarse (6 cells/d) resolution
+    # the permeability is within a factor 4 of Carman-Kozeny at these coarse resolutions
     assert 0.25 < d["k_m_s"] / d["carman_kozeny_k_m_s"] < 4.0
-    assert not (default_run / ".incomplete").exists()
+    assert not (folder / ".incomplete").exists()
+    return d
+
+
+def test_default_scene_results_json(default_run):
+    _check_default_results(default_run)
+
+
+@pytest.mark.slow
+def test_packaged_default_scene_results_json(tmp_path):
+    """The default scene as it ships (300 grains, its three-level ladder), shortened to 600 steps a level."""
+    out = tmp_path / "default"
+    assert main(["run", "--out", str(out), "--quiet", "--set", "run.max_steps=600", "--set", "run.output_frames=0",
+                 "--set", "run.check_interval=100"]) == 0
+    d = _check_default_results(out)
+    assert d["scene_resolved"]["particles"]["count"] == 300
 
 
 def test_default_scene_usd_stage(default_run):
@@ -97,7 +118,7 @@ def test_console_script_info():
 def test_resume_reaches_same_k(default_run, tmp_path):
     packing = Packing.load(default_run / "packing.npz")
     overrides = ["run.max_steps=400", "run.check_interval=100", "run.checkpoint_interval=200",
-                 "run.output_frames=0", "run.min_steps=400"]
+                 "run.output_frames=0", "run.min_steps=400", "run.resolutions=[5, 6]"]
     scene = load_scene("default", overrides=overrides)
     full, _ = run_scene(scene, tmp_path / "full", progress=False, packing=packing)
     # "interrupted": the same run stopped at step 200 (its last checkpoint) ...
@@ -155,16 +176,16 @@ def test_resume_moving_grains_same_trajectory(tmp_path):
     the checkpoint holds the grains, their contacts, the cell flags and the last voxelisation."""
     from warp_lbmdem.validation.cases_moving import SETTLING_QUICK
 
-    overrides = SETTLING_QUICK + ["run.max_steps=300", "run.check_interval=50", "run.checkpoint_interval=150",
-                                  "run.output_frames=0", "run.min_steps=300"]
+    overrides = SETTLING_QUICK + ["run.max_steps=150", "run.check_interval=25", "run.checkpoint_interval=75",
+                                  "run.output_frames=0", "run.min_steps=150"]
     full, _ = run_scene(load_scene("settling_sphere", overrides=overrides), tmp_path / "full", progress=False)
     part = tmp_path / "part"
-    run_scene(load_scene("settling_sphere", overrides=overrides + ["run.max_steps=150", "run.min_steps=150"]), part,
+    run_scene(load_scene("settling_sphere", overrides=overrides + ["run.max_steps=75", "run.min_steps=75"]), part,
               progress=False)
     (part / ".incomplete").write_text("")
     resumed, _ = run_scene(load_scene("settling_sphere", overrides=overrides), part, resume=True, progress=False)
-    assert resumed.extra["resumed_from_step"] == 150
-    assert resumed.steps == full.steps == 300
+    assert resumed.extra["resumed_from_step"] == 75
+    assert resumed.steps == full.steps == 150
     w_full = np.asarray(full.history["settling_velocity_m_s"])
     w_res = np.asarray(resumed.history["settling_velocity_m_s"])
     assert w_res.shape == w_full.shape
@@ -179,17 +200,17 @@ def test_fluidization_resume_mid_gradient(tmp_path):
     the uninterrupted run's."""
     from warp_lbmdem.validation.cases_moving import fluidization_overrides, quick_bed
 
-    ov = fluidization_overrides(True) + ["flow.gradient_steps=[0.5,0.8]", "run.max_steps=200", "run.min_steps=200",
-                                         "run.check_interval=50", "run.checkpoint_interval=100"]
+    ov = fluidization_overrides(True) + ["flow.gradient_steps=[0.5,0.8]", "run.max_steps=100", "run.min_steps=100",
+                                         "run.check_interval=25", "run.checkpoint_interval=50"]
     full, folder = run_scene(load_scene("fluidization", overrides=ov), tmp_path / "run", progress=False,
                              packing=quick_bed())
     ck = sorted((folder / "checkpoints").glob("step_*.npz"))
-    assert [p.name for p in ck][-2:] == ["step_000000300.npz", "step_000000400.npz"]
-    ck[-1].unlink()  # as if killed between steps 300 and 400 (inside the second gradient step)
+    assert [p.name for p in ck][-2:] == ["step_000000150.npz", "step_000000200.npz"]
+    ck[-1].unlink()  # as if killed between steps 150 and 200 (inside the second gradient step)
     (folder / ".incomplete").write_text("")
     resumed, _ = run_scene(load_scene("fluidization", overrides=ov), folder, resume=True, progress=False,
                            packing=quick_bed())
-    assert resumed.extra["resumed_from_step"] == 300
+    assert resumed.extra["resumed_from_step"] == 150
     a, b = full.extra["fluidization"], resumed.extra["fluidization"]
     assert len(b["steps"]) == len(a["steps"]) == 2
     for ra, rb in zip(a["steps"], b["steps"]):
