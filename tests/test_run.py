@@ -176,16 +176,16 @@ def test_resume_moving_grains_same_trajectory(tmp_path):
     the checkpoint holds the grains, their contacts, the cell flags and the last voxelisation."""
     from warp_lbmdem.validation.cases_moving import SETTLING_QUICK
 
-    overrides = SETTLING_QUICK + ["run.max_steps=150", "run.check_interval=25", "run.checkpoint_interval=75",
-                                  "run.output_frames=0", "run.min_steps=150"]
+    overrides = SETTLING_QUICK + ["run.max_steps=300", "run.check_interval=50", "run.checkpoint_interval=150",
+                                  "run.output_frames=0", "run.min_steps=300"]
     full, _ = run_scene(load_scene("settling_sphere", overrides=overrides), tmp_path / "full", progress=False)
     part = tmp_path / "part"
-    run_scene(load_scene("settling_sphere", overrides=overrides + ["run.max_steps=75", "run.min_steps=75"]), part,
+    run_scene(load_scene("settling_sphere", overrides=overrides + ["run.max_steps=150", "run.min_steps=150"]), part,
               progress=False)
     (part / ".incomplete").write_text("")
     resumed, _ = run_scene(load_scene("settling_sphere", overrides=overrides), part, resume=True, progress=False)
-    assert resumed.extra["resumed_from_step"] == 75
-    assert resumed.steps == full.steps == 150
+    assert resumed.extra["resumed_from_step"] == 150
+    assert resumed.steps == full.steps == 300
     w_full = np.asarray(full.history["settling_velocity_m_s"])
     w_res = np.asarray(resumed.history["settling_velocity_m_s"])
     assert w_res.shape == w_full.shape
@@ -200,17 +200,17 @@ def test_fluidization_resume_mid_gradient(tmp_path):
     the uninterrupted run's."""
     from warp_lbmdem.validation.cases_moving import fluidization_overrides, quick_bed
 
-    ov = fluidization_overrides(True) + ["flow.gradient_steps=[0.5,0.8]", "run.max_steps=100", "run.min_steps=100",
-                                         "run.check_interval=25", "run.checkpoint_interval=50"]
+    ov = fluidization_overrides(True) + ["flow.gradient_steps=[0.5,0.8]", "run.max_steps=200", "run.min_steps=200",
+                                         "run.check_interval=50", "run.checkpoint_interval=100"]
     full, folder = run_scene(load_scene("fluidization", overrides=ov), tmp_path / "run", progress=False,
                              packing=quick_bed())
     ck = sorted((folder / "checkpoints").glob("step_*.npz"))
-    assert [p.name for p in ck][-2:] == ["step_000000150.npz", "step_000000200.npz"]
-    ck[-1].unlink()  # as if killed between steps 150 and 200 (inside the second gradient step)
+    assert [p.name for p in ck][-2:] == ["step_000000300.npz", "step_000000400.npz"]
+    ck[-1].unlink()  # as if killed between steps 300 and 400 (inside the second gradient step)
     (folder / ".incomplete").write_text("")
     resumed, _ = run_scene(load_scene("fluidization", overrides=ov), folder, resume=True, progress=False,
                            packing=quick_bed())
-    assert resumed.extra["resumed_from_step"] == 150
+    assert resumed.extra["resumed_from_step"] == 300
     a, b = full.extra["fluidization"], resumed.extra["fluidization"]
     assert len(b["steps"]) == len(a["steps"]) == 2
     for ra, rb in zip(a["steps"], b["steps"]):
