@@ -52,6 +52,7 @@ def test_terminal_velocity_plateau_estimator():
     assert few["terminal_velocity_m_s"] == pytest.approx(-np.min(w[:2]))
 
 
+@pytest.mark.slow
 def test_settling_sphere_against_ten_cate_e4():
     """The settling scene reproduces ten Cate et al.'s (2002) experiment E4: at 6 cells/d the largest
     speed (from the displacement) within 3 % of their measured u_max and the measured history between
@@ -241,6 +242,7 @@ def test_moving_grains_refuse_gradient_scaling(bed):
                    packing=bed)
 
 
+@pytest.mark.slow
 def test_fluidization_onset_near_terzaghi(bed, tmp_path):
     """Upward flow raised in steps: the lift the coupling puts on the grains reaches their
     submerged weight at a gradient across the bed within 5 % of i_c = (G_s − 1)(1 − n), and the bed

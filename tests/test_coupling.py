@@ -90,6 +90,7 @@ def test_sc_array_zick_homsy_16_and_8_cells(device):
 
 
 # --- 3. moving spheres ---------------------------------------------------------------------
+@pytest.mark.slow  # the default run has the smaller diagonal case below
 def test_dragged_sphere_drag_opposes_motion_stokes_hasimoto(device):
     # sphere a = 4 dragged at U = 0.004 (Re = 0.19) through a 32³ periodic box, re-voxelised each
     # step; a body force on the fluid returns the momentum the sphere gave it (mean pressure gradient),
@@ -114,14 +115,18 @@ def test_dragged_sphere_diagonal_direction(device):
     assert abs(r["ratio"] - 1.0) < 0.15
 
 
-def test_spinning_sphere_torque_opposes_spin_rotlet(device):
+@pytest.mark.parametrize("box, radius, steps, tol", [
+    pytest.param(32, 4.0, 1000, 0.05, marks=pytest.mark.slow),
+    (24, 3.0, 600, 0.10),  # the default run's: a = 3 is about 7 % under the rotlet
+], ids=["a4", "a3"])
+def test_spinning_sphere_torque_opposes_spin_rotlet(box, radius, steps, tol, device):
     # sphere a = 4 spinning at Ω = 5e-4 about z in a 32³ periodic box: T = −8πμa³Ω (+O(φ) from images).
-    # Measured ratio 0.981 (a = 3: 0.928, a = 5: 0.992), steady after 1000 steps (~4 s).
-    r = cc.spinning_sphere(box=32, radius=4.0, omega=(0.0, 0.0, 5e-4), steps=1000, average=200, device=device)
+    # Measured ratio 0.981 (a = 3 in 24³: 0.928, a = 5: 0.992), steady after 1000 steps (~4 s).
+    r = cc.spinning_sphere(box=box, radius=radius, omega=(0.0, 0.0, 5e-4), steps=steps, average=200, device=device)
     print(f"torque/rotlet = {r['ratio']:.4f}, step alternation {r['alternation']:.2f}")
     assert r["torque_along"] < 0.0
     assert np.linalg.norm(r["torque"][:2]) < 1e-3 * abs(r["torque_along"])
-    assert abs(r["ratio"] - 1.0) < 0.05
+    assert abs(r["ratio"] - 1.0) < tol
     assert np.linalg.norm(r["force"]) < 1e-4 * abs(r["torque_along"]) / 4.0  # a pure spin makes no net force
 
 
@@ -141,7 +146,8 @@ def test_momentum_fluid_plus_free_particle_conserved(precision, tol, device):
     assert r["max_rel_drift"] < tol
 
 
-@pytest.mark.parametrize("variant", ["source", "particle"])
+# the particle variant with moving interiors runs by default in the virtual-mass test below
+@pytest.mark.parametrize("variant", ["source", pytest.param("particle", marks=pytest.mark.slow)])
 def test_momentum_and_mass_conserved_with_moving_bounce_back_interiors(variant, device):
     # particles.interior = "bounce_back" (the Simulation default for moving grains): cells wholly
     # inside the sphere are moving bounce-back nodes.  Link momentum 2 f + 6 w e.U_w, the fluid

@@ -355,15 +355,30 @@ BED_SPECS = ["fp32:lattice", "fp64:lattice", "fp16:lattice", "fp32:fluid", "fp64
              "fp32:lattice:linear:2:serial"]
 
 
+# the default run: every precision, both storages, the interpolated links with CPU slabs and the serial halo;
+# the other storage of each precision under -m slow
+SLOW_BED_SPECS = ("fp16:lattice", "fp32:fluid", "fp64:fluid")
+
+
+def _bed_run(tmp_path_factory, device, specs):
+    _require_mpi()
+    return _per_spec(run_check(tmp_path_factory.mktemp("bed"), 2, "bed", *specs, device=device))
+
+
 @pytest.fixture(scope="module")
 def bed_run(tmp_path_factory, device):
-    _require_mpi()
-    return _per_spec(run_check(tmp_path_factory.mktemp("bed"), 2, "bed", *BED_SPECS, device=device))
+    return _bed_run(tmp_path_factory, device, [s for s in BED_SPECS if s not in SLOW_BED_SPECS])
 
 
-@pytest.mark.parametrize("spec", BED_SPECS)
-def test_mpi_bed_bit_identical(bed_run, spec, device):
-    res = bed_run[spec]
+@pytest.fixture(scope="module")
+def bed_run_slow(tmp_path_factory, device):
+    return _bed_run(tmp_path_factory, device, SLOW_BED_SPECS)
+
+
+@pytest.mark.parametrize("spec", [pytest.param(s, marks=pytest.mark.slow) if s in SLOW_BED_SPECS else s
+                                  for s in BED_SPECS])
+def test_mpi_bed_bit_identical(spec, device, request):
+    res = request.getfixturevalue("bed_run_slow" if spec in SLOW_BED_SPECS else "bed_run")[spec]
     assert_bit_identical(res, 2, device)
     prec, storage = spec.split(":")[:2]
     assert all(x["precision"] == prec and x["storage"] == storage for x in res)
@@ -374,12 +389,17 @@ def test_mpi_bed_bit_identical(bed_run, spec, device):
 
 def test_mpi_bed_the_precisions_differ(bed_run):
     """(the comparisons above are of distinct runs: fp16 / fp32 / fp64 give distinct flows)"""
-    u = {s: bed_run[s][0]["u_max_one_rank"] for s in BED_SPECS[:3]}
+    u = {s: bed_run[s][0]["u_max_one_rank"] for s in ("fp32:lattice", "fp64:lattice", "fp16:fluid")}
     assert len(set(u.values())) == 3
-    assert bed_run["fp32:lattice"][0]["u_max_one_rank"] == bed_run["fp32:fluid"][0]["u_max_one_rank"]
 
 
-@pytest.mark.parametrize("n, specs", [(2, ["fp32:lattice", "fp16:fluid"]), (3, ["fp32:lattice", "fp64:fluid"])])
+@pytest.mark.slow
+def test_mpi_bed_the_storage_does_not_change_the_flow(bed_run, bed_run_slow):
+    assert bed_run["fp32:lattice"][0]["u_max_one_rank"] == bed_run_slow["fp32:fluid"][0]["u_max_one_rank"]
+
+
+@pytest.mark.parametrize("n, specs", [(2, ["fp32:lattice", "fp16:fluid"]),
+                                      pytest.param(3, ["fp32:lattice", "fp64:fluid"], marks=pytest.mark.slow)])
 def test_mpi_ring_across_the_periodic_seam(tmp_path, n, specs, device):
     by = _per_spec(run_check(tmp_path, n, "ring", *specs, device=device))
     assert sorted(by) == sorted(specs)

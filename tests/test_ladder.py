@@ -105,6 +105,7 @@ def test_prolonged_start_is_near_the_steady_flow():
     assert abs(rc.k_m_s / rf.k_m_s - 1.0) > 0.005  # (the levels do differ)
 
 
+@pytest.mark.slow
 def test_gci_band_covers_the_fine_grid_limit_on_a_small_bed():
     """A 30-grain lattice bed: the ladder 6/8/10 cells/d, its band against the same bed at 16 cells/d
     (measured on the CPU: 0.019297, 0.017511, 0.017435 and 0.017027 m/s; 0.017083 at 24 cells/d, the

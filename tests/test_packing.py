@@ -57,21 +57,32 @@ def test_porosity_of_simple_cubic_lattice():
     assert np.ptp(s3) < 1e-9
 
 
-def test_pack_quick_targets_and_save_load(tmp_path):
-    results = {}
-    for target in (0.40, 0.45):
-        r = packing_to_porosity(target, tolerance=0.01, seed=3, **QUICK)
-        p = r["packing"]
-        results[target] = p
-        assert p.porosity == pytest.approx(target, abs=0.01)
-        assert 0.0 < p.porosity_uncertainty < 0.02
-        assert p.parameters["max_overlap"] < 0.05
-        # independent re-measurement of the returned geometry
-        assert r["remeasured"] == pytest.approx(p.porosity, abs=1e-6)
-        # grains stay in the box above the floor, no big overlaps
-        assert np.all(p.positions[:, 2] - p.radii > -0.05 * p.radii)
+def _quick_pack(target):
+    r = packing_to_porosity(target, tolerance=0.01, seed=3, **QUICK)
+    p = r["packing"]
+    assert p.porosity == pytest.approx(target, abs=0.01)
+    assert 0.0 < p.porosity_uncertainty < 0.02
+    assert p.parameters["max_overlap"] < 0.05
+    # independent re-measurement of the returned geometry
+    assert r["remeasured"] == pytest.approx(p.porosity, abs=1e-6)
+    # grains stay in the box above the floor, no big overlaps
+    assert np.all(p.positions[:, 2] - p.radii > -0.05 * p.radii)
+    return p
+
+
+@pytest.fixture(scope="module")
+def quick_040():
+    return _quick_pack(0.40)
+
+
+@pytest.mark.slow
+def test_pack_quick_looser_target_needs_more_friction(quick_040):
     # looser target needs more deposition friction
-    assert results[0.45].parameters["deposition_s"] > results[0.40].parameters["deposition_s"]
+    assert _quick_pack(0.45).parameters["deposition_s"] > quick_040.parameters["deposition_s"]
+
+
+def test_pack_quick_target_and_save_load(tmp_path, quick_040):
+    results = {0.40: quick_040}
     path = tmp_path / "bed.npz"
     results[0.40].save(path)
     q = Packing.load(path)

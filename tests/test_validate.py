@@ -1,11 +1,12 @@
 """``lbmdem validate``: the command runs on CPU, its JSON lists every row, and it can fail.
 
-The default suite runs every quick case except the ``heavy`` ones, whose functions other test files run
-(``packing_porosity``: tests/test_packing.py; the interpolated Zick & Homsy rows: tests/test_solid_links.py;
-the dilute cubic arrays: tests/test_sphere_arrays.py; the settling sphere and fluidisation:
-tests/test_coupled.py; the default bed's ladder: tests/test_ladder.py), a few minutes on 2 CPU cores
-(the random array at 12 cells/d with PSM and at 8 with the CLI most of it); the whole ``--quick`` set is the slow-marked test
-(``pytest -m slow``).
+The default suite runs three cheap quick cases through the command (``CHEAP``: the table, the JSON and the
+verdict); every quick case but the ``heavy`` ones (``FAST``) and the whole ``--quick`` set are the
+slow-marked tests (``pytest -m slow``).  The case functions have their own tests: the flows in
+tests/test_lbm.py, the DEM cases in tests/test_dem.py, the coupling cases in tests/test_coupling.py,
+``packing_porosity`` in tests/test_packing.py, the interpolated Zick & Homsy rows in tests/test_solid_links.py,
+the dilute cubic arrays in tests/test_sphere_arrays.py, the settling sphere and fluidisation in
+tests/test_coupled.py, the default bed's ladder in tests/test_ladder.py.
 """
 
 import json
@@ -49,14 +50,19 @@ def test_registry_has_the_issue_cases():
     assert len(FAST) >= 15
 
 
-def test_validate_quick_cpu_json(tmp_path, capsys):
+# the default run's cases: a fluid, a DEM and a coupling case (the others' functions have their own tests)
+CHEAP = ["poiseuille", "restitution", "solid_fraction"]
+
+
+@pytest.mark.parametrize("names", [CHEAP, pytest.param(FAST, marks=pytest.mark.slow)], ids=["cheap", "fast"])
+def test_validate_quick_cpu_json(tmp_path, capsys, names):
     out = tmp_path / "v.json"
-    rc = main(["validate", "--quick", "--device", "cpu", "--quiet", "--json", str(out), *FAST])
+    rc = main(["validate", "--quick", "--device", "cpu", "--quiet", "--json", str(out), *names])
     table = capsys.readouterr().out
     doc = json.loads(out.read_text())
     assert rc == 0, table
     assert doc["all_passed"] and doc["quick"] and doc["n_failed"] == 0
-    _check_doc(doc, FAST)
+    _check_doc(doc, names)
     for head in ("case", "reference (source)", "measured", "error", "tolerance", "pass", "wall s", "device"):
         assert head in table
     assert "FAIL" not in table
