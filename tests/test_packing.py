@@ -70,25 +70,31 @@ def _quick_pack(target):
     return p
 
 
-@pytest.fixture(scope="module")
-def quick_040():
-    return _quick_pack(0.40)
-
-
 @pytest.mark.slow
-def test_pack_quick_looser_target_needs_more_friction(quick_040):
-    # looser target needs more deposition friction
-    assert _quick_pack(0.45).parameters["deposition_s"] > quick_040.parameters["deposition_s"]
+def test_pack_quick_targets_by_the_porosity_search():
+    # the whole search (3-6 depositions a target); a looser target needs more deposition friction
+    loose, dense = _quick_pack(0.45), _quick_pack(0.40)
+    assert loose.parameters["deposition_s"] > dense.parameters["deposition_s"]
 
 
-def test_pack_quick_target_and_save_load(tmp_path, quick_040):
-    results = {0.40: quick_040}
+def test_pack_known_deposition_parameter_and_save_load(tmp_path):
+    """The default run's packing: the quick bed deposited once from the parameter its search found (the
+    same bed bit for bit: the slow test below); it meets its target and survives a save and a load."""
+    from warp_lbmdem.validation.cases_moving import quick_bed
+
+    p = quick_bed()
+    assert p.porosity == pytest.approx(0.40, abs=0.01)
+    assert 0.0 < p.porosity_uncertainty < 0.02
+    assert p.parameters["max_overlap"] < 0.05
+    n, _, _ = measure_porosity(p.positions, p.radii, p.region_lo, p.region_hi, lateral_periodic=True)
+    assert n == pytest.approx(p.porosity, abs=1e-6)  # independent re-measurement of the returned geometry
+    assert np.all(p.positions[:, 2] - p.radii > -0.05 * p.radii)  # above the floor, no big overlaps
     path = tmp_path / "bed.npz"
-    results[0.40].save(path)
+    p.save(path)
     q = Packing.load(path)
-    assert np.array_equal(q.positions, results[0.40].positions)
-    assert np.array_equal(q.radii, results[0.40].radii)
-    assert q.porosity == results[0.40].porosity
+    assert np.array_equal(q.positions, p.positions)
+    assert np.array_equal(q.radii, p.radii)
+    assert q.porosity == p.porosity
     assert q.parameters["target_porosity"] == 0.40
     assert q.periodic == (True, True, False)
 

@@ -111,6 +111,7 @@ def test_cubic_array_constants_are_the_lattices_madelung_constants():
     assert dilute_array_drag(0.027, "sc") == pytest.approx(2.008, rel=3e-3)
 
 
+@pytest.mark.slow  # a validation run; the arrays themselves are built and measured above
 def test_dilute_bcc_array_against_the_lattice_sum(device):
     """The body-centred array at φ = 0.027 (two spheres of 8 cells/d in a 27³ cube, the interpolated
     boundary): K within 1 % of 1 / (1 − α φ^{1/3} + φ) (measured +0.18 %)."""
