@@ -203,6 +203,7 @@ def test_mass_conserved_source_variant(device):
 
 
 # --- 5. random array vs van der Hoef et al. (2005) ----------------------------------------
+@pytest.mark.slow
 def test_random_array_van_der_hoef_quick(device):
     # 108 equal spheres (hard-sphere Monte Carlo from FCC), φ = 0.45, 12 cells/d, 60³ box, within 10 %.
     # Monodisperse: the Sauter mean d32 = Σd³/Σd² is the diameter.  Measured +3.8 % (CPU).
@@ -216,6 +217,17 @@ def test_random_array_van_der_hoef_quick(device):
     assert abs(r["phi_lattice"] / r["phi"] - 1.0) < 0.005
     assert r["re"] < 0.1
     assert abs(r["error"]) < 0.10
+
+
+def test_random_array_van_der_hoef_coarse(device):
+    # the default run's: 32 spheres at 8 cells/d (27³ box).  PSM under-resolves the gaps at 8 cells/d and
+    # under-predicts the drag, so K lies above van der Hoef's by the documented +19..+25 % of the 108-sphere
+    # arrays (measured +27 % with these 32): the arrays, their lattice φ and the permeability path, not its accuracy
+    r = cc.random_array_permeability(n_cells_fcc=2, solid_fraction=0.45, cells_per_diameter=8.0, device=device)
+    assert r["count"] == 32 and r["min_gap"] >= 0.0
+    assert abs(r["phi_lattice"] / r["phi"] - 1.0) < 0.005
+    assert r["re"] < 0.1
+    assert 0.0 < r["error"] < 0.4
 
 
 @pytest.mark.slow
