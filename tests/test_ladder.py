@@ -161,10 +161,11 @@ def test_single_level_carries_a_discretisation_estimate():
     sc = load_scene("default", overrides=["domain.cells_per_diameter=8"])
     e = discretisation_estimate_for(sc)
     assert math.isfinite(e["relative"]) and 0.0 < e["relative"] < 0.2, e
-    # relative to the grid-converged k: k(8) = k_inf (1 + a 8^-p / k_inf) of the bed's model (+6.6 %)
+    # relative to the grid-converged k: k(8) = k_inf (1 + (a 8^-p + b 8^-q) / k_inf) of the bed's model
     m = json.loads(CONVERGENCE_DATA.read_text())["models"]["interpolated:cli"]
-    assert e["relative"] == pytest.approx(m["a"] * 8.0 ** -m["p"] / m["k_inf"], rel=1e-12)
-    assert e["relative"] == pytest.approx(0.0664, abs=5e-4)
+    assert e["relative"] == pytest.approx((m["a"] * 8.0 ** -m["p"] + m["b"] * 8.0 ** -m["q"]) / m["k_inf"], rel=1e-12)
+    measured = m["k"][m["levels"].index(8)] / m["k_inf"] - 1.0  # +5.8 % above the bed's grid limit
+    assert e["relative"] == pytest.approx(measured, abs=0.005)
     assert "default bed" in e["basis"]
     psm = discretisation_estimate_for(load_scene("default", overrides=["fluid.solid_boundary=psm"]))
     assert math.isfinite(psm["relative"]) and psm["relative"] > e["relative"]
@@ -318,33 +319,16 @@ def test_progress_names_the_level(tmp_path, capsys):
     assert "level 1/2 (6 cells/d)" in err and "level 2/2 (8 cells/d)" in err, err[-2000:]
 
 
-def test_sample_set_with_the_ladder_on_the_first_packing_end_to_end(tmp_path, capsys):
-    """The default scene's path on coarse levels: three packings, each one deposition (their calibrations
-    given), the ladder on the first, the others at its coarsest level through its grid ratio; the top
-    results.json holds the sand's k, both parts of the band and no single packing's lattice figures."""
-    out = tmp_path / "s"
-    rc = main(["run", "default", "--quiet", "--out", str(out), "--set", "run.resolutions=[5, 6]",
-               "--set", "run.max_steps=800", "--set", "run.output_frames=0"])
-    assert rc == 0
-    line = capsys.readouterr().out
-    d = json.loads((out / "results.json").read_text())
-    s = d["extra"]["samples"]
-    first = json.loads((out / "samples" / "seed_0" / "results.json").read_text())
-    lad = first["extra"]["ladder"]
-    ratio = lad["k_extrapolated_m_s"] / next(r["k_m_s"] for r in lad["levels"] if r["cells_per_diameter"] == 5)
-    ks = [first["k_m_s"]]
-    for seed in (1, 2):
-        one = json.loads((out / "samples" / f"seed_{seed}" / "results.json").read_text())
-        assert one["scene_resolved"]["domain"]["cells_per_diameter"] == 5
-        ks.append(ratio * one["k_m_s"])
-        assert abs(one["porosity"] - 0.40) <= 0.005  # one deposition, at the target porosity
-    assert [p["k_m_s"] for p in s["samples"]] == pytest.approx(ks, rel=1e-12)
-    assert d["k_m_s"] == pytest.approx(np.mean(ks), rel=1e-12)
-    u = d["k_uncertainty"]
-    assert u["relative"] == pytest.approx(math.hypot(u["sampling_relative"], u["grid_relative"]))
-    assert u["grid_relative"] == pytest.approx(0.5 * (lad["k_band_m_s"][1] - lad["k_band_m_s"][0]) / first["k_m_s"])
-    for key in ("steps", "hydraulic_gradient", "discharge_velocity_m_s", "history"):
-        assert key not in d
-    assert d["device_name"] and d["warp_version"]
-    assert "mean of 3 packings" in line and "sampling ±" in line and "grid ±" in line
-    assert (out / "resolution_ladder.png").is_file()  # the first packing's pictures at the top
+
+@pytest.mark.parametrize("over", [["particles.seed=4"], ["particles.frozen=false"], ["scene.kind=fluidization"]])
+def test_an_override_to_one_bed_takes_the_scene_files_seeds_away(over):
+    """The default scene packs three seeds; an override that makes it one bed (its seed, moving grains, another
+    kind) runs that bed, and overriding the seeds drops the file's calibrations of its own seeds."""
+    sc = load_scene("default", overrides=over)
+    assert sc.particles.seeds is None and sc.particles.seeds_deposition_s is None
+    assert sc.run.sample_resolutions == "each"
+    both = load_scene("default", overrides=over[:1] + ["particles.seeds=[4, 5]"]) if over[0].startswith("particles.seed=") \
+        else None
+    if both is not None:
+        assert both.particles.seeds == (4, 5) and both.particles.seeds_deposition_s is None
+    assert load_scene("default").particles.seeds == (0, 1, 2)

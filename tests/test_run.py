@@ -16,20 +16,25 @@ from warp_lbmdem.scene import load_scene
 from warp_lbmdem.simulation import Simulation
 
 
-# the default scene at a smaller size: 240 grains (the fewest its packing makes at about this count), a
-# two-level ladder at 5 and 6 cells per d50; the packaged scene as it ships is the slow test below
-SMALL_DEFAULT = ["--set", "particles.count=240", "--set", "run.resolutions=[5, 6]", "--set", "run.max_steps=300",
-                 "--set", "run.min_steps=300"]
+# the default scene on coarser levels: its three packings (each one deposition, from its calibration), the
+# ladder at 5 and 6 cells per d50 on the first; the packaged scene as it ships is the slow test below
+SMALL_DEFAULT = ["--set", "run.resolutions=[5, 6]", "--set", "run.max_steps=300", "--set", "run.min_steps=300"]
 
 
 @pytest.fixture(scope="module")
-def default_run(tmp_path_factory):
-    """The packaged default scene, made smaller and shortened, run once through the CLI."""
+def default_set(tmp_path_factory):
+    """The packaged default scene on coarser levels and shortened, run once through the CLI: its folder."""
     out = tmp_path_factory.mktemp("runs") / "default"
     rc = main(["run", "--out", str(out), "--quiet", *SMALL_DEFAULT, "--set", "run.output_frames=3",
                "--set", "run.check_interval=100"])
     assert rc == 0
     return out
+
+
+@pytest.fixture(scope="module")
+def default_run(default_set):
+    """The default run's first packing: a complete ladder run folder."""
+    return default_set / "samples" / "seed_0"
 
 
 def _check_default_results(folder):
@@ -60,7 +65,7 @@ def test_packaged_default_scene_results_json(tmp_path):
     out = tmp_path / "default"
     assert main(["run", "--out", str(out), "--quiet", "--set", "run.max_steps=600", "--set", "run.output_frames=0",
                  "--set", "run.check_interval=100"]) == 0
-    d = _check_default_results(out)
+    d = _check_default_results(out / "samples" / "seed_0")
     assert d["scene_resolved"]["particles"]["count"] == 300
 
 
@@ -218,3 +223,34 @@ def test_fluidization_resume_mid_gradient(tmp_path):
         assert rb["lift_over_weight"] == pytest.approx(ra["lift_over_weight"], rel=1e-6)
         assert rb["bed_height_m"] == pytest.approx(ra["bed_height_m"], rel=1e-9)
     assert b["onset_gradient"] == pytest.approx(a["onset_gradient"], rel=1e-6)
+
+
+def test_sample_set_with_the_ladder_on_the_first_packing(default_set):
+    """The default scene's path on coarse levels: three packings, each one deposition (their calibrations
+    given), the ladder on the first, the others at its coarsest level through its grid ratio; the top
+    results.json holds the sand's k, both parts of the band and no single packing's lattice figures."""
+    out = default_set
+    d = json.loads((out / "results.json").read_text())
+    s = d["extra"]["samples"]
+    first = json.loads((out / "samples" / "seed_0" / "results.json").read_text())
+    lad = first["extra"]["ladder"]
+    ratio = lad["k_extrapolated_m_s"] / next(r["k_m_s"] for r in lad["levels"] if r["cells_per_diameter"] == 5)
+    ks = [first["k_m_s"]]
+    for seed in (1, 2):
+        one = json.loads((out / "samples" / f"seed_{seed}" / "results.json").read_text())
+        assert one["scene_resolved"]["domain"]["cells_per_diameter"] == 5
+        ks.append(ratio * one["k_m_s"])
+        assert abs(one["porosity"] - 0.40) <= 0.005  # one deposition, at the target porosity
+    assert [p["k_m_s"] for p in s["samples"]] == pytest.approx(ks, rel=1e-12)
+    assert d["k_m_s"] == pytest.approx(np.mean(ks), rel=1e-12)
+    u = d["k_uncertainty"]
+    assert u["relative"] == pytest.approx(math.hypot(u["sampling_relative"], u["grid_relative"]))
+    assert u["grid_relative"] == pytest.approx(0.5 * (lad["k_band_m_s"][1] - lad["k_band_m_s"][0]) / first["k_m_s"])
+    for key in ("steps", "hydraulic_gradient", "discharge_velocity_m_s", "history"):
+        assert key not in d
+    assert d["device_name"] and d["warp_version"]
+    from warp_lbmdem.ladder import samples_line
+
+    line = samples_line(s)
+    assert "mean of 3 packings" in line and "sampling ±" in line and "grid ±" in line
+    assert (out / "resolution_ladder.png").is_file()  # the first packing's pictures at the top

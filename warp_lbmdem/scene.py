@@ -255,7 +255,7 @@ _FIELDS = [
     _num("particles.virtual_mass", "float", 1.0, "Virtual-mass coefficient C_v of moving grains (Schwarz, Kempe & Fröhlich 2015): (m + C_v ρ_f V) ΔU = F Δt + C_v ρ_f V ΔU_prev each fluid step. It stabilises the explicit coupling, which oscillates and blows up for light or coarsely resolved grains (ρ_s/ρ_f below about 1 + 10/a, a the radius in cells: sand at 6 cells/d is there), and leaves steady states unchanged; 0 = the plain explicit update. Ladd's staircase (particles.surface = \"bounce_back\") needs more near τ = ½: ten Cate's E4 at 6 cells/d (τ 0.53) blew up with C_v = 1 and ran with 2.", ge=0, le=4),
     _bool("particles.rotation", True, "Integrate grain rotation."),
     _num("particles.seed", "int", 0, "Random seed of the packing generator.", ge=0),
-    _num("particles.seeds", "int_list", None, "Several packings of the same grading (one per seed, each run as particles.seed would be, with the ladder if run.resolutions is set): the run reports the mean k over the samples with their scatter (standard deviation and the standard error of the mean) beside the discretisation band. Needs particles.source = \"generate\".", ge=0),
+    _num("particles.seeds", "int_list", None, "Several packings of the same grading (one per seed, each run as particles.seed would be, with the ladder if run.resolutions is set): the run reports the mean k over the samples and a band of its sampling part (the 95 % t-interval of the mean) and its grid part. Needs particles.source = \"generate\" and frozen grains; an override of particles.seed, source, file, frozen or scene.kind (one bed) drops the scene file's seeds unless it sets them too.", ge=0),
     _num("particles.seeds_deposition_s", "float_list", None, "With particles.seeds: the porosity calibration (particles.deposition_s) of each seed's packing, one per seed in the same order (each sample's packing.npz holds it in parameters.deposition_s): every packing is then one deposition instead of a search.", ge=0, le=1),
     _num("particles.deposition_s", "float", None, "Where the porosity calibration of a generated packing starts: the deposition parameter s (0 frictionless, the densest bed; 1 the loosest) that an earlier calibration of the same grains found (a run folder's packing.npz holds it in parameters.deposition_s). One deposition when it still gives particles.porosity within 0.005; else the usual search. Without it the search takes 3 to 6 depositions.", ge=0, le=1),
     _num("particles.stiffness_scale", "float", 1.0, "DEM reduced-stiffness factor applied to E (larger DEM step, softer grains).", gt=0, le=1, interval=True),
@@ -801,6 +801,13 @@ def _resolve_alternatives(v: dict[str, Any], explicit) -> None:
         v[alt] = None
 
 
+#: a scene's plan of several packings of its generated bed (particles.seeds and what goes with it) ...
+SAMPLING_KEYS = ("particles.seeds", "particles.seeds_deposition_s", "run.sample_resolutions")
+#: ... which an override of one of these keys (one packing: its seed, a file, moving grains, another kind)
+#: takes away, unless the same overrides also set the plan
+ONE_BED_KEYS = ("particles.seed", "particles.source", "particles.file", "particles.frozen", "scene.kind")
+
+
 def _cross_check(v: dict[str, Any], base_dir: Path | None, explicit=frozenset()) -> None:
     """Rules that involve more than one key. ``explicit``: the keys the scene (file or overrides) set,
     for the rules about a key that was set rather than defaulted."""
@@ -1114,6 +1121,14 @@ def scene_from_dict(data: Mapping, overrides=None, *, source: str | None = None,
             flat.pop(key, None)  # back to the default
         else:
             flat[key] = value
+
+    # an override that makes the scene one bed (its seed, a packing file, moving grains, another kind) takes
+    # the scene file's sampling plan away with it, as an override of one way to give a value replaces the other
+    if overridden & set(ONE_BED_KEYS) and not overridden & set(SAMPLING_KEYS):
+        for key in SAMPLING_KEYS:
+            flat.pop(key, None)
+    if "particles.seeds" in overridden and "particles.seeds_deposition_s" not in overridden:
+        flat.pop("particles.seeds_deposition_s", None)  # (the scene file's calibrations are its own seeds')
 
     values: dict[str, Any] = {}
     for key, f in SCHEMA.items():
