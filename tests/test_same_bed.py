@@ -23,14 +23,15 @@ def test_a_generated_bed_is_deposited_on_the_cpu_whatever_the_run_device(monkeyp
 
 
 def test_the_cpu_deposition_is_deterministic(tmp_path):
-    """Two depositions of one scene and seed: the same grains bit for bit, the same fingerprint, and the
-    saved file (written atomically: no temporary left) reads back as the same bed."""
-    from warp_lbmdem.packing import Packing
+    """Two CPU depositions of the same grains and seed (one deposition each, as a scene's calibrated packing
+    is made): the same grains bit for bit, the same fingerprint, and the saved file (written atomically: no
+    temporary left) reads back as the same bed."""
+    from warp_lbmdem.packing import Packing, pack
     from warp_lbmdem.run import packing_fingerprint
 
-    sc = load_scene("default", overrides=["particles.count=260", "particles.seed=5", "particles.porosity=0.42",
-                                          "particles.deposition_s=0.4"])
-    a, b = scene_packing(sc), scene_packing(sc)
+    kw = dict(target_porosity=None, n_particles=240, seed=5, deposition_s=0.36, device="cpu", aspect=3.0,
+              floor_margin=1.0, top_margin=1.5)
+    a, b = pack(**kw), pack(**kw)
     assert np.array_equal(a.positions, b.positions) and np.array_equal(a.radii, b.radii)
     assert packing_fingerprint(a) == packing_fingerprint(b)
     a.save(tmp_path / "bed.npz")
