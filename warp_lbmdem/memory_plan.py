@@ -755,17 +755,27 @@ def check_box(shape, precision="fp32", device=None, what="bench lbm --size", ran
     C = 8 if precision == "fp64" else 4
     dev_b = cells / max(int(ranks), 1) * (2 * (Q * S + 4 * C) + 1)
     host_b = cells / max(int(ranks), 1) * (24 + Q * S) + STATE_BUILD_CHUNK
+    short = _short_of_memory(dev_b, host_b, device)
+    if short is not None:
+        need, have, where = short
+        side = int(round(shape[0] * (DEVICE_FRACTION * have / need) ** (1 / 3)))
+        raise SceneError(f"{what}: the box {' x '.join(str(int(n)) for n in shape)} = {cells:,} cells needs "
+                         f"~{_gib(need)} GiB on {where}, above {DEVICE_FRACTION:.0%} of its {_gib(have)} GiB; "
+                         f"about {side} cells a side fit")
+    return dev_b + host_b
+
+
+def _short_of_memory(dev_b, host_b, device):
+    """(bytes needed, bytes there, where) of the first memory that ``dev_b`` device bytes and ``host_b`` host
+    bytes overfill (beyond DEVICE_FRACTION; on the CPU both are the host's), or None when both fit."""
     total, alias, cuda = device_memory(device)
     checks = [(dev_b + (0 if cuda else host_b), total, alias)]
     if cuda:
         checks.append((host_b, host_memory(), "the host"))
     for need, have, where in checks:
         if have and need > DEVICE_FRACTION * have:
-            side = int(round(shape[0] * (DEVICE_FRACTION * have / need) ** (1 / 3)))
-            raise SceneError(f"{what}: the box {' x '.join(str(int(n)) for n in shape)} = {cells:,} cells needs "
-                             f"~{_gib(need)} GiB on {where}, above {DEVICE_FRACTION:.0%} of its {_gib(have)} GiB; "
-                             f"about {side} cells a side fit")
-    return dev_b + host_b
+            return need, have, where
+    return None
 
 
 def check_dem(n, device=None, what="bench dem --particles"):
@@ -775,15 +785,11 @@ def check_dem(n, device=None, what="bench dem --particles"):
     n = int(n)
     dev_b = _dem_bytes(n, 0, (128, 128, 128))
     host_b = n * (3 * 8 * 4 + 8)  # positions, velocities and their float64 build copies, radii
-    total, alias, cuda = device_memory(device)
-    checks = [(dev_b + (0 if cuda else host_b), total, alias)]
-    if cuda:
-        checks.append((host_b, host_memory(), "the host"))
-    for need, have, where in checks:
-        if have and need > DEVICE_FRACTION * have:
-            fit = int(n * DEVICE_FRACTION * have / need)
-            raise SceneError(f"{what}: {n:,} grains need ~{_gib(need)} GiB on {where}, above {DEVICE_FRACTION:.0%} "
-                             f"of its {_gib(have)} GiB; about {fit:,} grains fit")
+    short = _short_of_memory(dev_b, host_b, device)
+    if short is not None:
+        need, have, where = short
+        raise SceneError(f"{what}: {n:,} grains need ~{_gib(need)} GiB on {where}, above {DEVICE_FRACTION:.0%} "
+                         f"of its {_gib(have)} GiB; about {int(n * DEVICE_FRACTION * have / need):,} grains fit")
     return dev_b + host_b
 
 
