@@ -504,7 +504,8 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
 
         per = []
         last = None
-        first_only = scene.run.sample_resolutions == "first"
+        # (without run.resolutions every packing runs its one level: "first" changes nothing)
+        first_only = scene.run.sample_resolutions == "first" and scene.run.resolutions is not None
         n0 = min(scene.run.resolutions) if first_only else None
         for i, seed in enumerate(seeds):
             state["i"] = i

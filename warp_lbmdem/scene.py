@@ -875,9 +875,9 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None, explicit=frozenset())
     if sd is not None and (seeds is None or len(sd) != len(seeds)):
         raise SceneError(f"particles.seeds_deposition_s must hold one value in [0, 1] for each of particles.seeds "
                          f"({'none set' if seeds is None else len(seeds)}), got {list(sd)}")
-    if v["run.sample_resolutions"] != "each" and (seeds is None or v["run.resolutions"] is None):
-        raise SceneError('run.sample_resolutions = "first" needs particles.seeds and run.resolutions (it runs the '
-                         "ladder on the first packing only)")
+    if v["run.sample_resolutions"] != "each" and seeds is None:
+        raise SceneError('run.sample_resolutions = "first" needs particles.seeds (it runs the ladder of '
+                         "run.resolutions on the first of several packings only)")
     if seeds is not None:
         if len(seeds) < 2 or len(set(seeds)) != len(seeds):
             raise SceneError(f"particles.seeds must be two or more different seeds (integers ≥ 0), got {list(seeds)}")
