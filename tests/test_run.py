@@ -254,3 +254,28 @@ def test_sample_set_with_the_ladder_on_the_first_packing(default_set):
     line = samples_line(s)
     assert "mean of 3 packings" in line and "sampling ±" in line and "grid ±" in line
     assert (out / "resolution_ladder.png").is_file()  # the first packing's pictures at the top
+
+
+def test_a_resumed_sample_set_keeps_only_samples_that_ran_what_it_asks(default_set, tmp_path):
+    """A sample set interrupted after its samples finished: a resume with the same scene writes the same k;
+    one that asks another plan (each packing its own ladder) refuses the kept samples instead of mixing a
+    single level's k with extrapolated ones."""
+    import shutil
+
+    from warp_lbmdem.output import INCOMPLETE_MARKER
+
+    def interrupted(name):
+        out = tmp_path / name
+        shutil.copytree(default_set, out)
+        (out / "results.json").unlink()
+        (out / INCOMPLETE_MARKER).write_text("")
+        return out
+
+    args = ["run", "--quiet", *SMALL_DEFAULT, "--set", "run.output_frames=3", "--set", "run.check_interval=100"]
+    same = interrupted("same")
+    assert main([*args, "--out", str(same), "--resume"]) == 0
+    k = json.loads((default_set / "results.json").read_text())["k_m_s"]
+    assert json.loads((same / "results.json").read_text())["k_m_s"] == k
+    other = interrupted("other")
+    assert main([*args, "--set", "run.sample_resolutions=each", "--out", str(other), "--resume"]) == 2
+    assert not (other / "results.json").exists()

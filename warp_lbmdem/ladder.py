@@ -522,6 +522,14 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
             if d is not None:
                 check_finished_run(sub, sc, d.get("scene_resolved"))
                 lad = (d.get("extra") or {}).get("ladder")
+                # (run.resolutions may change on a resume: a kept sample must have run what this scene asks)
+                ran = [level_n(r) for r in lad["levels"]] if lad else None
+                want = list(sc.run.resolutions) if sc.run.resolutions is not None else None
+                if ran != want or (want is None and int(d.get("scene_resolved", {}).get("domain", {}).get(
+                        "cells_per_diameter", sc.domain.cells_per_diameter)) != sc.domain.cells_per_diameter):
+                    raise SceneError(f"{sub}: the finished sample ran {'levels ' + str(ran) if ran else 'one level'}, "
+                                     f"this scene asks for {'levels ' + str(want) if want else 'one level'} "
+                                     f"(run.resolutions, run.sample_resolutions): run it again with --overwrite")
                 per.append({"seed": int(seed), "k_run_m_s": float(d["k_m_s"]), "porosity": float(d["porosity"]),
                             "k_band_m_s": d.get("k_band_m_s"), "kept_from_earlier_run": True,
                             "levels": lad["levels"] if lad else None, "converged": bool(d.get("converged", True))})
@@ -556,6 +564,7 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
         # one packing's lattice measurements would read as the sand's: they stay in samples/seed_S/
         for key in SAMPLE_SET_DROPS:
             payload.pop(key, None)
+        payload["extra"] = {"samples": summary}
         payload["converged"] = all(bool(p.get("converged", True)) for p in per)
         payload["k_band_m_s"] = summary["k_band_m_s"]
         payload["k_uncertainty"] = summary["uncertainty"]
@@ -564,7 +573,8 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
         import warp as wp
 
         payload["warp_version"] = wp.__version__
-        payload["device_name"] = wp.get_device(results.device).name
+        payload["device"] = wp.get_device(device).alias
+        payload["device_name"] = wp.get_device(device).name
         folder.write_text("scene.toml", scene_to_toml(scene))
         # the first packing's pictures and USD scene at the top, as a ladder shows its finest level's
         first_dir = Path(out_dir) / "samples" / f"seed_{int(seeds[0])}"
@@ -578,7 +588,7 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
 
 #: the keys of one run that a sample set's results.json leaves out (each sample's results.json has them)
 SAMPLE_SET_DROPS = ("steps", "hydraulic_gradient", "discharge_velocity_m_s", "pressure_drop_pa", "reynolds", "mach",
-                    "carman_kozeny_k_m_s", "history", "units", "counters", "levels_folder")
+                    "carman_kozeny_k_m_s", "history", "units", "counters")
 
 #: the files of the first packing a sample set's folder shows at its top
 SAMPLE_SET_SHOWS = ("scene.usda", "velocity_slice.png", "convergence.png", "resolution_ladder.png")
@@ -608,7 +618,10 @@ def _sample_k(per, n0=None):
     ratio = None
     if n0 is not None:
         first = per[0]
-        k_n0 = next(float(r["k_m_s"]) for r in first["levels"] if int(r.get("cells_per_diameter", -1)) == int(n0))
+        k_n0 = next((float(r["k_m_s"]) for r in first["levels"] or () if level_n(r) == int(n0)), None)
+        if k_n0 is None:
+            raise SceneError(f"the first packing's ladder has no level at {n0}: its ratio cannot take the others "
+                             f"to the limit (run it again with --overwrite)")
         ratio = first["k_run_m_s"] / k_n0
     for i, p in enumerate(per):
         q = {k: v for k, v in p.items() if k != "levels"}
@@ -687,7 +700,7 @@ def samples_line(summary):
     if not math.isfinite(summary["uncertainty"]["relative"]):
         return (f"k = {summary['k_mean_m_s']:.4g} m/s (mean of {n} packings: scatter "
                 f"{summary['scatter_relative'] * 100:.1f} % between them), no uncertainty band: "
-                f"{summary['uncertainty']['holds'][-1]}")
+                f"{summary['uncertainty']['holds'][-1].removeprefix('no band: ')}")
     d = summary["discretisation_relative"]
     dtext = f", grid ±{d * 100:.1f} %" if math.isfinite(d) else ", grid not measured"
     return (f"k = {summary['k_mean_m_s']:.4g} m/s ± {summary['uncertainty']['relative'] * 100:.1f} % "

@@ -1129,6 +1129,8 @@ def scene_from_dict(data: Mapping, overrides=None, *, source: str | None = None,
             flat.pop(key, None)
     if "particles.seeds" in overridden and "particles.seeds_deposition_s" not in overridden:
         flat.pop("particles.seeds_deposition_s", None)  # (the scene file's calibrations are its own seeds')
+    if "particles.seeds" in overridden and "particles.seeds" not in flat and "run.sample_resolutions" not in overridden:
+        flat.pop("run.sample_resolutions", None)  # (no seeds left: no plan of several packings)
 
     values: dict[str, Any] = {}
     for key, f in SCHEMA.items():
