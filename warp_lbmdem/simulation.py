@@ -261,8 +261,7 @@ class Simulation:
         sc = self.scene
         units = self.units
         nz = self.shape[2]
-        dp_phys = gradient * units.rho * G * (nz - 2 * sc.domain.buffer_cells) * units.dx
-        drho = units.density_difference_for_pressure(dp_phys)
+        drho = units.density_difference_for_gradient(gradient, nz - 2 * sc.domain.buffer_cells)
         self.gradient_scale = 1.0
         if drho > 0.01 and self.frozen:
             self.gradient_scale = 0.01 / drho

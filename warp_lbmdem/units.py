@@ -249,6 +249,11 @@ class LatticeUnits:
         """Lattice density difference Δρ that gives the physical pressure difference dp (Pa)."""
         return self.pressure_to_lattice(dp) * 3.0
 
+    def density_difference_for_gradient(self, gradient, cells):
+        """Lattice density difference Δρ across ``cells`` cells along the flow for a hydraulic gradient
+        i = ΔP / (ρ g L)."""
+        return self.density_difference_for_pressure(gradient * self.rho * G * cells * self.dx)
+
     def force_to_physical(self, f_lu):
         return f_lu * self.force_scale
 

@@ -298,7 +298,7 @@ def bench_gradient(scene, packing=None, margin=4.0):
     (:data:`~warp_lbmdem.units.MIN_LATTICE_DRIVE`; the margin covers the estimate of a bed not yet packed).
     In the Darcy regime neither k nor the step's cost depends on it.  Returns (gradient, density difference)."""
     from ..memory_plan import _bed_geometry
-    from ..units import G, MIN_LATTICE_DRIVE, LatticeUnits
+    from ..units import MIN_LATTICE_DRIVE, LatticeUnits
 
     f = scene.fluid
     geo = _bed_geometry(scene, packing)
@@ -307,7 +307,7 @@ def bench_gradient(scene, packing=None, margin=4.0):
     bed_cells = math.ceil(geo.z_extent / units.dx)
     steps = scene.flow.gradient_steps
     i0 = float(steps[0]) if steps else float(scene.flow.hydraulic_gradient)
-    drho = units.density_difference_for_pressure(i0 * units.rho * G * bed_cells * units.dx)
+    drho = units.density_difference_for_gradient(i0, bed_cells)
     floor = margin * MIN_LATTICE_DRIVE[f.precision][0]
     if drho >= floor:
         return i0, drho
