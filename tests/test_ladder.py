@@ -257,6 +257,52 @@ def test_first_ladder_ratio_takes_every_packing_to_the_limit():
     assert [p["k_m_s"] for p in _sample_k(per)] == [5.7e-3, 6.3e-3, 5.4e-3]  # "each": every sample's own k
 
 
+def test_measured_model_takes_every_packing_to_the_limit():
+    """run.sample_resolutions = "model": each packing's one level divided by 1 + e of the measured
+    convergence model, its band ± the model's uncertainty, which is the band's grid part."""
+    from warp_lbmdem.convergence import model_correction
+    from warp_lbmdem.ladder import _sample_k, samples_summary
+
+    mc = model_correction("interpolated", "parabolic", 16)
+    # the model goes through the bed's measured levels: at 16 cells/d50 the measured k is 1.42 % above the limit
+    assert 0.010 < mc["relative"] < 0.020 and 0.005 < mc["uncertainty"] < 0.02 and mc["model"] == "interpolated:parabolic"
+    per = [{"seed": s, "k_run_m_s": k, "porosity": 0.4, "k_band_m_s": None, "levels": None}
+           for s, k in ((0, 5.89e-3), (1, 5.69e-3), (2, 5.40e-3))]
+    out = _sample_k(per, None, mc)
+    assert [p["k_m_s"] for p in out] == pytest.approx([p["k_run_m_s"] / (1 + mc["relative"]) for p in per])
+    assert out[1]["k_level_m_s"] == 5.69e-3 and out[1]["grid_model_relative"] == mc["relative"]
+    s = samples_summary(out)
+    assert s["discretisation_relative"] == pytest.approx(mc["uncertainty"])
+    assert "measured convergence model" in s["uncertainty"]["holds"][1]
+    assert s["uncertainty"]["relative"] == pytest.approx((s["sampling_relative"] ** 2 + mc["uncertainty"] ** 2) ** 0.5)
+    for args, needle in ((("interpolated", "parabolic", 80), "outside the levels measured"),
+                         (("bounce_back", "cli", 16), "outside the levels measured with bounce_back, 6..12"),
+                         (("interpolated", "quadratic", 16), "no measured convergence model")):
+        assert needle in model_correction(*args)["error"]
+
+
+def test_the_scene_files_cuda_table_applies_on_a_gpu_only():
+    """The default scene's [cuda] table (eight packings at 16 cells/d50, parabolic rule, the measured model)
+    replaces the file's keys on a CUDA device; an override still wins; its keys are checked on every device."""
+    from warp_lbmdem.errors import SceneError
+    from warp_lbmdem.scene import load_scene, scene_from_dict
+
+    cpu, gpu = load_scene("default", device="cpu"), load_scene("default", device="cuda:0")
+    assert (cpu.fluid.interpolation, cpu.run.sample_resolutions, cpu.run.resolutions) == ("cli", "first", (8, 10, 12))
+    assert (gpu.fluid.interpolation, gpu.domain.cells_per_diameter, gpu.run.sample_resolutions) == ("parabolic", 16, "model")
+    assert gpu.run.resolutions is None and len(gpu.particles.seeds) == len(gpu.particles.seeds_deposition_s) == 8
+    assert load_scene("default") == cpu  # (no device named: the file's own keys)
+    assert load_scene("default", ["domain.cells_per_diameter=24"], device="cuda:0").domain.cells_per_diameter == 24
+    one = load_scene("default", ["particles.seed=3"], device="cuda:0")  # one bed: the sampling plan goes
+    assert one.particles.seeds is None and one.run.sample_resolutions == "each"
+    with pytest.raises(SceneError, match=r"fluid\.nope.*in \[cuda\]"):
+        scene_from_dict({"fluid": {"tau": 0.8}, "cuda": {"fluid": {"nope": 1}}})
+    with pytest.raises(SceneError, match=r"outside the levels measured"):
+        load_scene("default", ["domain.cells_per_diameter=64"], device="cuda:0")
+    with pytest.raises(SceneError, match=r"unset run\.resolutions"):
+        load_scene("default", ["run.sample_resolutions=model", "run.resolutions=[8, 10, 12]"])
+
+
 def test_single_runs_the_first_seeds_packing_at_one_level():
     from warp_lbmdem.commands import single_scene
     from warp_lbmdem.scene import load_scene

@@ -47,3 +47,33 @@ def test_bench_dem_refuses_a_bed_beyond_memory_before_allocating(monkeypatch):
     assert memory_plan.check_dem(10_000) < 2**30
     with pytest.raises(SceneError, match=r"bench dem --particles: 100,000,000 grains need .* grains fit"):
         memory_plan.check_dem(100_000_000)
+
+
+def test_a_packing_deposited_in_a_worker_process_is_the_runs_own(monkeypatch):
+    """The sample set's packings deposited beside the run (warp_lbmdem.prepack, spawned processes) are the
+    grains the run's own process deposits, bit for bit; a worker that fails hands back None (the run then
+    packs, and reports, itself); $LBMDEM_PACK_WORKERS caps the workers (0 or 1: none) and is checked."""
+    import warp_lbmdem.scene
+    from warp_lbmdem import prepack
+    from warp_lbmdem.errors import SceneError
+    from warp_lbmdem.run import packing_fingerprint
+
+    ov = {"particles.count": 280, "particles.seeds": None, "particles.porosity": None, "particles.seed": 4}
+    good = load_scene("default", overrides=ov)
+    bad = load_scene("default", overrides={**ov, "particles.count": 3})  # (too few grains for the bed: refused)
+    monkeypatch.setattr(prepack, "worker_count", lambda n: 2)
+    with prepack.Prepacker({0: good, 1: bad}, device="cpu") as pp:
+        assert pp.get(0) is None  # (a CPU run: its lattice steps take every core, so no workers)
+    monkeypatch.setattr(warp_lbmdem.scene, "is_cuda_device", lambda d: True)
+    with prepack.Prepacker({0: good, 1: bad}, device="cuda:0") as pp:
+        own = scene_packing(good)  # (meanwhile, in this process)
+        got = {i: pp.get(i) for i in (0, 1)}
+        assert pp.get(0) is None  # (handed out once)
+    assert got[1] is None
+    assert packing_fingerprint(got[0]) == packing_fingerprint(own)
+    monkeypatch.undo()
+    monkeypatch.setenv(prepack.WORKERS_ENV, "1")
+    assert prepack.worker_count(8) == 0
+    monkeypatch.setenv(prepack.WORKERS_ENV, "x")
+    with pytest.raises(SceneError, match=r"\$LBMDEM_PACK_WORKERS must be an integer"):
+        prepack.worker_count(8)

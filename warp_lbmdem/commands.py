@@ -25,7 +25,8 @@ def _run(args, comm):
     overrides = parse_set(args.set or [])
     if getattr(args, "memory_limit_gb", None) is not None:
         overrides["run.memory_limit_gb"] = args.memory_limit_gb
-    scene = load_scene(args.scene or "default", overrides=overrides)
+    # (on a CUDA device, Warp's default where --device is left out, the scene file's [cuda] table applies)
+    scene = load_scene(args.scene or "default", overrides=overrides, device=args.device or "default")
     if args.single:  # one level of one packing (the first seed's, with its calibration)
         scene = single_scene(scene)
     if args.converge and scene.run.resolutions is None:

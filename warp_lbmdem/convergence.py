@@ -889,3 +889,44 @@ def discretisation_estimate_for(scene, n=None):
     return {"relative": e, "basis": f"the default bed's measured convergence with {key} ({lo}-{hi} cells/d, "
                                     f"docs/accuracy.md): an estimate for other beds{note}; "
                                     f"lbmdem run --converge measures this sample's own", "model": key}
+
+
+#: Roache's safety factor for an error measured by a study in the asymptotic range (Fs of the GCI)
+MODEL_SAFETY = 1.25
+
+
+def model_correction(solid_boundary: str, interpolation: str, n: int):
+    """The measured convergence model's correction of a run at n cells/d50 to the grid limit
+    (``run.sample_resolutions = "model"``): {"relative": e (k_run = k_inf (1 + e)), "uncertainty": u
+    (relative half-width, Fs × √(the limit's half-range² + the model's residual rms²)), "model",
+    "levels", "basis"}, or {"error": why it cannot be used} (no model for the boundary, n outside the
+    measured levels, no measured limit)."""
+    key = f"interpolated:{interpolation}" if solid_boundary == "interpolated" else solid_boundary
+    try:
+        data = json.loads(CONVERGENCE_DATA.read_text())
+    except (OSError, ValueError):
+        return {"error": "no measured convergence model is installed"}
+    models = data.get("models", {})
+    model = models.get(key)
+    if model is None:
+        return {"error": f"no measured convergence model for fluid.solid_boundary {key!r} "
+                         f"(measured: {', '.join(sorted(models))})"}
+    lo, hi = int(model["levels"][0]), int(model["levels"][-1])
+    if not lo <= int(n) <= hi:
+        return {"error": f"domain.cells_per_diameter = {n} is outside the levels measured with {key}, {lo}..{hi}"}
+    limit = data.get("limit") or {}
+    k_inf = float(model.get("k_inf", float("nan")))
+    rng = limit.get("range_m_s")
+    if not rng or not k_inf > 0:
+        return {"error": "the convergence data hold no measured grid limit"}
+    a, p, b, q = (float(model.get(x, 0.0)) for x in ("a", "p", "b", "q"))
+    e = (_model_term(a, p, n) + _model_term(b, q, n)) / k_inf
+    half = 0.5 * (float(rng[1]) - float(rng[0])) / k_inf
+    resid = float(model.get("residual_rms_relative", float("nan")))
+    u = MODEL_SAFETY * math.hypot(half, resid)
+    if not (math.isfinite(e) and math.isfinite(u)):
+        return {"error": f"the measured convergence model for {key} is not usable"}
+    return {"relative": float(e), "uncertainty": float(u), "model": key, "levels": [lo, hi],
+            "basis": f"the default bed's measured convergence with {key} ({lo}-{hi} cells/d50): the run's k at {n} "
+                     f"cells/d50 is {e * 100:+.2f} % from the grid limit; the band's grid part is Fs = {MODEL_SAFETY:g} "
+                     f"× (the limit's half-range {half * 100:.2f} % ⊕ the model's residual {resid * 100:.2f} %)"}

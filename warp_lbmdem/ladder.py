@@ -483,7 +483,7 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
     state = {"i": 0}
     if lead:  # interrupted: the exception says what --resume will do
         folder.on_interrupt = lambda e: interrupt_note(e, folder, _samples_phrase(seeds, out_dir, state["i"], e))
-    with folder:
+    with folder, contextlib.ExitStack() as stack:
         t0 = time.perf_counter()
         first = sample_scene(scene, 0)
         if first.run.resolutions is not None:
@@ -507,6 +507,16 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
         # (without run.resolutions every packing runs its one level: "first" changes nothing)
         first_only = scene.run.sample_resolutions == "first" and scene.run.resolutions is not None
         n0 = min(scene.run.resolutions) if first_only else None
+        sample_scenes = [sample_scene(scene, i, level=n0 if first_only and i > 0 else None) for i in range(len(seeds))]
+        # the one-level samples that start afresh are deposited in worker processes meanwhile (one process:
+        # none); a resumed sample's packing is its folder's
+        from .distributed import world
+        from .prepack import Prepacker
+
+        fresh = {i: sc for i, sc in enumerate(sample_scenes)
+                 if sc.run.resolutions is None and not (resume and (Path(out_dir) / "samples" / f"seed_{int(seeds[i])}").exists())}
+        prepack = Prepacker(fresh if world() is None and len(fresh) > 1 else {}, device)
+        stack.callback(prepack.close)
         for i, seed in enumerate(seeds):
             state["i"] = i
             sub = Path(out_dir) / "samples" / f"seed_{int(seed)}"
@@ -514,7 +524,7 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
             # particles.seeds_deposition_s gives each seed its own)
             # (with run.sample_resolutions = "first": the coarsest level only, taken to the limit by the first
             # ladder's ratio)
-            sc = sample_scene(scene, i, level=n0 if first_only and i > 0 else None)
+            sc = sample_scenes[i]
             log(f"sample {i + 1}/{len(seeds)}: particles.seed = {seed}"
                 + (f" ({n0} cells/d50, the first packing's grid ratio)" if first_only and i > 0 else ""))
             d = lead_value(json.loads((sub / "results.json").read_text()) if resume and (sub / "results.json").exists()
@@ -542,13 +552,19 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
                 levels = res.extra["ladder"]["levels"]
             else:
                 res, _ = run_scene(sc, sub, device=device, resume=again, overwrite=overwrite, progress=progress, log=log,
-                                   on_start=begin, lock=False)
+                                   on_start=begin, lock=False, packing=None if again else prepack.get(i))
                 band = levels = None
             per.append({"seed": int(seed), "k_run_m_s": float(res.k_m_s), "porosity": float(res.porosity),
                         "k_band_m_s": band, "kept_from_earlier_run": False, "levels": levels,
                         "converged": bool(res.converged)})
             last = res
-        per = _sample_k(per, n0)
+        mc = None
+        if scene.run.sample_resolutions == "model":
+            from .convergence import model_correction
+
+            mc = model_correction(scene.fluid.solid_boundary, scene.fluid.interpolation,
+                                  scene.domain.cells_per_diameter)
+        per = _sample_k(per, n0, mc)
         begin()  # (every sample kept: the folder starts here)
         summary = samples_summary(per)
         if last is None:
@@ -610,10 +626,20 @@ def _samples_phrase(seeds, out_dir, i, exc):
     return kept + how + (f", then seed {_joined(rest)}" if rest else "")
 
 
-def _sample_k(per, n0=None):
+def _sample_k(per, n0=None, model=None):
     """Each sample's k: its own (a ladder's extrapolated k, or its one level's); with ``n0`` (the first
     sample alone ran the ladder) every other sample's level at n0 cells/d50 times the first ladder's ratio
-    of extrapolated k to its level at n0."""
+    of extrapolated k to its level at n0; with ``model`` (convergence.model_correction: run.sample_resolutions
+    = "model") every sample's one level divided by 1 + e, its band ± the model's uncertainty."""
+    if model is not None:
+        out = []
+        for p in per:
+            q = {k: v for k, v in p.items() if k not in ("levels", "k_run_m_s")}
+            k = p["k_run_m_s"] / (1.0 + model["relative"])
+            q.update(k_m_s=k, k_level_m_s=p["k_run_m_s"], grid_model_relative=model["relative"],
+                     k_band_m_s=[k * (1.0 - model["uncertainty"]), k * (1.0 + model["uncertainty"])])
+            out.append(q)
+        return out
     out = []
     ratio = None
     if n0 is not None:
@@ -674,6 +700,9 @@ def samples_summary(per):
     if unestimated:
         total = float("nan")
         holds.append(f"no band: the discretisation band of {len(unestimated)} sample ladder(s) cannot be estimated")
+    elif math.isfinite(disc_rel) and any("grid_model_relative" in p for p in per):
+        holds.append("grid: the measured convergence model's uncertainty (each packing's one level taken to the "
+                     "grid limit by the default bed's measured convergence), added in quadrature")
     elif math.isfinite(disc_rel):
         holds.append("grid: the " + ("first packing's ladder band (GCI, or its data-range floor), which the other "
                                      "packings take through its grid ratio" if any("grid_ratio" in p for p in per)

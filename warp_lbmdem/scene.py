@@ -270,7 +270,7 @@ _FIELDS = [
     _num("flow.gradient_steps", "float_list", None, "Fluidization: hydraulic gradients applied one after the other (each run to steady state).", gt=0, le=50),
     _enum("flow.direction", ("forward", "backward"), "Flow towards +flow_axis (forward) or −flow_axis (backward); with flow_axis = z, forward is upward."),
     # [run]
-    _enum("run.sample_resolutions", ("each", "first"), "With particles.seeds and run.resolutions: \"each\" runs the ladder on every packing; \"first\" runs it on the first seed's packing only and every other packing at the ladder's coarsest level, each taken to the grid limit by the first packing's ratio of extrapolated to coarsest-level k (the grid's relative error is a property of the sand's geometry, not of one packing): the same sampling error for a fraction of the cost."),
+    _enum("run.sample_resolutions", ("each", "first", "model"), "With particles.seeds: \"each\" runs the ladder of run.resolutions on every packing; \"first\" runs it on the first seed's packing only and every other packing at the ladder's coarsest level, each taken to the grid limit by the first packing's ratio of extrapolated to coarsest-level k (the grid's relative error is a property of the sand's geometry, not of one packing): the same sampling error for a fraction of the cost; \"model\" runs every packing at domain.cells_per_diameter only (no run.resolutions), each taken to the grid limit by the default bed's measured convergence of the boundary model (warp_lbmdem/data/convergence_default_bed.json, within its measured levels), the grid part of the band that model's uncertainty (its limit's range and its residual, Fs = 1.25)."),
     _num("run.resolutions", "int_list", None, "Resolution ladder of `lbmdem run` (permeability of frozen grains, sphere_array, image): cells per diameter of each level (4..64; for scene.kind = \"image\" image.cells_per_voxel of each level, 1..8), run coarse to fine on the same packing (each level starts from the coarser level's steady field); results.json then reports every level's k, the observed order, the Richardson-extrapolated k and the Grid Convergence Index of the finest level. Without it (or with --single, or from Python's Simulation) one level runs at domain.cells_per_diameter.", ge=1, le=64),
     _num("run.max_steps", "int", 20000, "Maximum fluid steps (per gradient step in fluidization).", ge=1),
     _num("run.min_steps", "int", 500, "Fluid steps before convergence may stop the run.", ge=0),
@@ -876,8 +876,19 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None, explicit=frozenset())
         raise SceneError(f"particles.seeds_deposition_s must hold one value in [0, 1] for each of particles.seeds "
                          f"({'none set' if seeds is None else len(seeds)}), got {list(sd)}")
     if v["run.sample_resolutions"] != "each" and seeds is None:
-        raise SceneError('run.sample_resolutions = "first" needs particles.seeds (it runs the ladder of '
-                         "run.resolutions on the first of several packings only)")
+        raise SceneError(f'run.sample_resolutions = "{v["run.sample_resolutions"]}" needs particles.seeds ('
+                         + ("it runs the ladder of run.resolutions on the first of several packings only)"
+                            if v["run.sample_resolutions"] == "first" else
+                            "it takes each of several packings to the grid limit by the measured convergence model)"))
+    if v["run.sample_resolutions"] == "model" and seeds is not None:
+        if res is not None:
+            raise SceneError('run.sample_resolutions = "model" runs each packing at domain.cells_per_diameter only: '
+                             f"unset run.resolutions (got {list(res)}), or use \"first\" / \"each\" for a ladder")
+        from .convergence import model_correction
+
+        mc = model_correction(v["fluid.solid_boundary"], v["fluid.interpolation"], v["domain.cells_per_diameter"])
+        if "error" in mc:
+            raise SceneError(f'run.sample_resolutions = "model": {mc["error"]}')
     if seeds is not None:
         if len(seeds) < 2 or len(set(seeds)) != len(seeds):
             raise SceneError(f"particles.seeds must be two or more different seeds (integers ≥ 0), got {list(seeds)}")
@@ -1079,16 +1090,60 @@ def _build(values: dict[str, Any], source: str | None) -> Scene:
     return Scene(**sections, source=source)
 
 
-def scene_from_dict(data: Mapping, overrides=None, *, source: str | None = None, base_dir=None, default_name="scene") -> Scene:
+#: the scene file's table of values for a run on a CUDA device (the plan a GPU affords: finer levels, more
+#: packings); it holds sections and keys as the file does, and replaces those keys there before overrides
+DEVICE_TABLE = "cuda"
+
+
+def _device_table(data: Mapping) -> dict[str, Any]:
+    """The scene file's ``[cuda]`` table as flat keys, each checked against the schema."""
+    body = data.get(DEVICE_TABLE)
+    if body is None:
+        return {}
+    if not isinstance(body, Mapping):
+        raise SceneError(f"[{DEVICE_TABLE}] must be a table of sections, got {_short_repr(body)}")
+    out = {}
+    for sec, keys in body.items():
+        if sec not in SECTIONS or not isinstance(keys, Mapping):
+            raise SceneError(f"[{DEVICE_TABLE}] holds sections of keys ([{DEVICE_TABLE}.fluid] ...), got "
+                             f"{_short_repr(sec)} = {_short_repr(keys)}" if sec in SECTIONS else
+                             _unknown_key_message(str(sec)) + f" (in [{DEVICE_TABLE}])")
+        for name, value in keys.items():
+            key = f"{sec}.{name}"
+            if key not in SCHEMA:
+                raise SceneError(_unknown_key_message(key) + f" (in [{DEVICE_TABLE}])")
+            out[key] = value
+    return out
+
+
+def is_cuda_device(device) -> bool:
+    """Whether a Warp device name (``"cuda:0"``, ``"cpu"``, or ``"default"`` for Warp's default device)
+    is a CUDA device."""
+    name = str(device)
+    if name.startswith("cuda"):
+        return True
+    if name == "cpu":
+        return False
+    import warp as wp
+
+    return bool(wp.get_device(None if name == "default" else name).is_cuda)
+
+
+def scene_from_dict(data: Mapping, overrides=None, *, source: str | None = None, base_dir=None, default_name="scene",
+                    cuda: bool = False) -> Scene:
     """Validate a nested dict (as TOML gives it) plus overrides into a :class:`Scene`.
 
     ``base_dir`` resolves a relative ``particles.file`` from the data (overrides resolve
-    against the current directory).
+    against the current directory).  ``cuda``: the run is on a CUDA device, so the data's ``[cuda]``
+    table (if any) replaces the keys it names (overrides still win); its keys are checked either way.
     """
     if not isinstance(data, Mapping):
         raise SceneError(f"a scene must be a table of sections, got {type(data).__name__}")
+    device_keys = _device_table(data)
     flat: dict[str, Any] = {}
     for sec, body in data.items():
+        if sec == DEVICE_TABLE:
+            continue
         if sec not in SECTIONS:
             raise SceneError(_unknown_key_message(str(sec)))
         if not isinstance(body, Mapping):
@@ -1099,6 +1154,14 @@ def scene_from_dict(data: Mapping, overrides=None, *, source: str | None = None,
                 raise SceneError(_unknown_key_message(key))
             if value is not None:  # None (from scene_to_dict / JSON) = not set
                 flat[key] = value
+    if cuda:
+        partners0 = {**ALTERNATIVES, **{t: a for a, t in ALTERNATIVES.items()}}
+        for key, value in device_keys.items():
+            if key in partners0 and partners0[key] not in device_keys:
+                flat.pop(partners0[key], None)
+            flat[key] = value
+        if device_keys.get("run.sample_resolutions") == "model" and "run.resolutions" not in device_keys:
+            flat.pop("run.resolutions", None)  # (each packing at its one level: the file's ladder goes)
 
     base = Path(base_dir) if base_dir is not None else None
     for fkey in ("particles.file", "image.file"):
@@ -1127,6 +1190,8 @@ def scene_from_dict(data: Mapping, overrides=None, *, source: str | None = None,
     if overridden & set(ONE_BED_KEYS) and not overridden & set(SAMPLING_KEYS):
         for key in SAMPLING_KEYS:
             flat.pop(key, None)
+    if over.get("run.sample_resolutions") == "model" and "run.resolutions" not in overridden:
+        flat.pop("run.resolutions", None)  # (each packing at its one level: the file's ladder goes)
     if "particles.seeds" in overridden and "particles.seeds_deposition_s" not in overridden:
         flat.pop("particles.seeds_deposition_s", None)  # (the scene file's calibrations are its own seeds')
     if "particles.seeds" in overridden and "particles.seeds" not in flat and "run.sample_resolutions" not in overridden:
@@ -1150,11 +1215,13 @@ def scene_from_dict(data: Mapping, overrides=None, *, source: str | None = None,
     return _build(values, source)
 
 
-def load_scene(path_or_name, overrides: dict | list[str] | None = None) -> Scene:
+def load_scene(path_or_name, overrides: dict | list[str] | None = None, device=None) -> Scene:
     """Load and validate a scene: a packaged name (``"default"``) or a path to a ``.toml`` file.
 
     ``overrides`` is ``{"fluid.tau": 0.9}`` (or nested ``{"fluid": {"tau": 0.9}}``) or
     ``["fluid.tau=0.9", ...]`` as given to ``--set``; overrides are validated like the file.
+    ``device``: the Warp device the scene will run on (a name, or None for Warp's default device); on
+    a CUDA device the file's ``[cuda]`` table applies.  Left out, the scene is the file's own.
     """
     if isinstance(path_or_name, Scene):
         return path_or_name.with_overrides(overrides)
@@ -1171,7 +1238,8 @@ def load_scene(path_or_name, overrides: dict | list[str] | None = None) -> Scene
                          f"within each other hundreds of levels deep; a scene's deepest value is a list of "
                          f"[x, y, z] lists)") from None
     try:
-        return scene_from_dict(data, overrides, source=str(path), base_dir=path.parent, default_name=path.stem)
+        return scene_from_dict(data, overrides, source=str(path), base_dir=path.parent, default_name=path.stem,
+                               cuda=device is not None and is_cuda_device(device))
     except SceneError as e:
         msg = str(e)
         if "(in scene file" not in msg and "(from an override)" not in msg:
