@@ -63,3 +63,40 @@ def test_bench_gradient_estimate_matches_the_built_lattice():
     sim = Simulation(sc, device="cpu", packing=pk)
     built = abs(sim.fluid_model.rho_low - sim.fluid_model.rho_high) / sim.gradient_scale
     assert drho == pytest.approx(built, rel=0.15)
+
+
+def test_launch_sweep_option_is_checked(capsys):
+    """``bench fluidization --launch-sweep``: BLOCK_DIM:MAX_REGISTERS pairs, a bad one exit 2 naming the option."""
+    from warp_lbmdem.cli import main, parse_launch_sweep
+
+    assert parse_launch_sweep("128:0, 64:96,256") == [(128, 0), (64, 96), (256, 0)]
+    assert parse_launch_sweep(None) is None
+    for bad in ("100:0", "128:20", "128:x", "", "128:300"):
+        assert main(["bench", "fluidization", "--launch-sweep", bad]) == 2
+        assert "--launch-sweep takes BLOCK_DIM:MAX_REGISTERS" in capsys.readouterr().err
+
+
+def test_a_relaunched_step_kernel_steps_as_before():
+    """FluidSolver.set_launch rebuilds the step kernels with another block size and register cap (a CUDA
+    probe; on the CPU the same arithmetic): the populations after it are those of the first launch."""
+    import numpy as np
+
+    from warp_lbmdem.lbm import FluidModel, FluidSolver
+
+    m = FluidModel(shape=(8, 8, 8), tau=0.8, precision="fp32", periodic=(True, True, True),
+                   body_force=(1e-5, 0.0, 0.0), device="cpu")
+    out = []
+    for launch in (None, (128, 96)):
+        s = FluidSolver(m, threads=1)
+        if launch:
+            s.set_launch(*launch)
+            assert (s.block_dim, s.max_registers) == launch
+        a, b = m.state(), m.state()
+        for _ in range(6):
+            s.step(a, b)
+            a, b = b, a
+        out.append(a.f.numpy().copy())
+        s.close()
+    np.testing.assert_array_equal(out[0], out[1])
+    with pytest.raises(ValueError, match="block_dim"):
+        s.set_launch(100, 0)

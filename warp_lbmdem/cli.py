@@ -85,7 +85,7 @@ def _cmd_bench(args):
         grains = args.grains if args.grains is not None else (50_000 if cuda else 400)
         cpd = args.fluid_cells_per_diameter if args.fluid_cells_per_diameter else (9 if cuda else 6)
         rows.append(bench.bench_fluidization(grains=grains, cells_per_diameter=cpd, steps=n["steps"],
-                                             device=args.device))
+                                             device=args.device, launch_sweep=args.launch_sweep))
     from .distributed import world
 
     comm = world()
@@ -109,6 +109,33 @@ def _check_bench_options(args):
     in_range("--cells-per-diameter", args.cells_per_diameter, ge=4, le=64)  # domain.cells_per_diameter
     in_range("--fluid-cells-per-diameter", args.fluid_cells_per_diameter, ge=4, le=64)
     in_range("--threads", args.threads, ge=1, what="a whole number of threads")
+    args.launch_sweep = parse_launch_sweep(getattr(args, "launch_sweep", None))
+
+
+#: the CUDA block sizes ``bench fluidization --launch-sweep`` takes
+BLOCK_DIMS = (32, 64, 96, 128, 192, 256, 384, 512, 1024)
+
+
+def parse_launch_sweep(text):
+    """``--launch-sweep "128:0,256:128"``: (block_dim, max_registers) pairs, checked (exit 2 naming the
+    option); None when not given."""
+    from .errors import SceneError
+
+    if text is None:
+        return None
+    out = []
+    for item in str(text).split(","):
+        bd, _, mr = item.strip().partition(":")
+        try:
+            pair = (int(bd), int(mr or 0))
+        except ValueError:
+            pair = None
+        if pair is None or pair[0] not in BLOCK_DIMS or not (pair[1] == 0 or 32 <= pair[1] <= 255):
+            raise SceneError(f"--launch-sweep takes BLOCK_DIM:MAX_REGISTERS pairs, comma separated (block_dim one of "
+                             f"{', '.join(map(str, BLOCK_DIMS))}; max_registers 0 for the compiler's choice, or "
+                             f"32..255), got {item.strip()!r}")
+        out.append(pair)
+    return out
 
 
 # what Warp's native start-up prints on a machine without the NVIDIA driver (a CPU-only laptop or CI)
@@ -245,6 +272,10 @@ def build_parser():
     s.add_argument("--fluid-cells-per-diameter", type=int, default=None,
                    help="fluidization: lattice resolution of d50 (default 9 on CUDA, 6 on the CPU)")
     s.add_argument("--threads", type=int, default=None, help="CPU slab threads (default: one per core)")
+    s.add_argument("--launch-sweep", default=None, metavar="BD:MR,...",
+                   help="fluidization: the coupled step again with each fluid-kernel launch, BLOCK_DIM:MAX_REGISTERS "
+                        "(threads a CUDA block; registers a thread, 0 the compiler's choice), one entry each in the "
+                        "row's launch_sweep")
     s.add_argument("--weak", action="store_true",
                    help="lbm under mpiexec -n N: a size x size x (size N) box, a size³ block a rank (weak scaling); "
                         "default: the size³ box split over the ranks (strong scaling)")

@@ -507,12 +507,10 @@ class FluidSolver:
         grain_parts = {"grain": ("grain",), "lists": ("psm", "covered")}.get(self.moving_split_mode, ())
         part = "plain" if self.moving_split else "all"
         # (split: the plain kernel; _grain_kernels holds the kernels of the compact list's cells)
-        self._kernels = {m: make_step_kernel(dataclasses.replace(model.step_config(macro=m),
-                                                                 compact=self.compact and not m,
-                                                                 bounce_slots=self.bounce_slots,
-                                                                 global_hash=hash_offset is not None,
-                                                                 moving_part=part))
-                         for m in (False, True)}
+        self._part = part
+        self.block_dim = 256  # threads per CUDA block of the step kernels (set_launch)
+        self.max_registers = 0  # registers per thread the step kernels are capped at (0: the compiler's choice)
+        self._kernels = self._step_kernels()
         # the grain kernels of the split: {macro: [(part, kernel), ...]}
         self._grain_kernels = {m: [(part, make_step_kernel(dataclasses.replace(
             model.step_config(macro=m), global_hash=hash_offset is not None, moving_part=part)))
@@ -737,7 +735,7 @@ class FluidSolver:
                 bounds = np.linspace(0, nz, self.threads + 1).astype(int) * (nx * ny)
                 ranges = [(int(a), int(b - a)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
             launches = [wp.launch(kernel, dim=n, inputs=self._inputs(state_in, state_out, macro, psm, cell0),
-                                  device=self.device, record_cmd=True) for cell0, n in ranges]
+                                  device=self.device, record_cmd=True, block_dim=self.block_dim) for cell0, n in ranges]
             if self.moving_split:
                 # the grain kernels over their lists' fixed capacity (threads past a list's end return);
                 # each writes its list's cells, the plain kernel the others, so the launches run in any
@@ -763,6 +761,27 @@ class FluidSolver:
                     launch.set_param_at_index(i, v)
             entry[1] = scalars
         return entry[0]
+
+    def _step_kernels(self):
+        m_ = self.model
+        return {m: make_step_kernel(dataclasses.replace(m_.step_config(macro=m), compact=self.compact and not m,
+                                                        bounce_slots=self.bounce_slots,
+                                                        global_hash=self._hash_offset is not None,
+                                                        moving_part=self._part, max_registers=self.max_registers))
+                for m in (False, True)}
+
+    def set_launch(self, block_dim=256, max_registers=0):
+        """A probe of the step kernels' launch on CUDA: ``block_dim`` threads a block and at most
+        ``max_registers`` registers a thread (0: the compiler's choice), which together set how many
+        warps an SM holds.  The kernels are rebuilt and the recorded launches dropped (a Simulation's
+        graphs must be dropped too: ``Simulation.set_fluid_launch``)."""
+        if int(block_dim) not in (32, 64, 96, 128, 192, 256, 384, 512, 1024):
+            raise ValueError(f"block_dim must be a multiple of 32 in 32..1024 that the probe knows, got {block_dim}")
+        if not (int(max_registers) == 0 or 32 <= int(max_registers) <= 255):
+            raise ValueError(f"max_registers must be 0 (the compiler's choice) or 32..255, got {max_registers}")
+        self.block_dim, self.max_registers = int(block_dim), int(max_registers)
+        self._kernels = self._step_kernels()
+        self._recorded.clear()
 
     def step(self, state_in: FluidState, state_out: FluidState, macro=False, psm: PsmCoupling = None):
         """One fused step; with macro=True state_out.rho/u hold this step's fields."""

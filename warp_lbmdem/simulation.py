@@ -737,6 +737,12 @@ class Simulation:
                 st.time, st.step_count, self.psm.force_reductions = books[1:]
         return cap.graph
 
+    def set_fluid_launch(self, block_dim=256, max_registers=0):
+        """A probe: the fluid step kernels launched with ``block_dim`` threads a CUDA block and capped at
+        ``max_registers`` registers a thread (FluidSolver.set_launch); the captured graphs are dropped."""
+        self.fluid_solver.set_launch(block_dim, max_registers)
+        self._graphs.clear()
+
     def _graph_failed(self, exc):
         self._graph_error = f"{type(exc).__name__}: {exc}"
         self._graphs.clear()

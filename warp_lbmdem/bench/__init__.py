@@ -495,11 +495,15 @@ def fluidization_scene(grains=50_000, cells_per_diameter=8):
     return scene, packing
 
 
-def bench_fluidization(grains=50_000, cells_per_diameter=8, steps=20, device=None):
+def bench_fluidization(grains=50_000, cells_per_diameter=8, steps=20, device=None, launch_sweep=None):
     """The fluidisation scene at size: upward flow through a ``grains``-sphere bed of free grains
     (BCC lattice bed, n ≈ 0.5), i = 0.5.  Seconds per coupled step (graphs on CUDA, no
     synchronisation inside), and the split voxelise / fluid / forces / DEM sub-steps from a
-    synchronised run, with the fluid stage's MLUPS and the DEM's particle-steps per second."""
+    synchronised run, with the fluid stage's MLUPS and the DEM's particle-steps per second.
+
+    ``launch_sweep``: (block_dim, max_registers) pairs; the same simulation then steps again with each
+    launch of the fluid kernels (``FluidSolver.set_launch``), one entry each in the row's
+    ``launch_sweep`` (seconds a step, the fluid stage, the kernel's registers and spills)."""
     from ..simulation import Simulation
 
     device = wp.get_device(device)
@@ -526,4 +530,12 @@ def bench_fluidization(grains=50_000, cells_per_diameter=8, steps=20, device=Non
         row["dem_particle_steps_per_s"] = len(packing.radii) * sim.dem_substeps / stages["dem"]
     row["bound_by"] = max(stages, key=stages.get) if stages else None
     row.update(_moving_split_row(sim, stages.get("fluid")))
+    if launch_sweep:
+        row["launch_sweep"] = []
+        for block_dim, max_registers in launch_sweep:
+            sim.set_fluid_launch(block_dim, max_registers)
+            t_l, _, st = _timed_steps(sim, steps)
+            row["launch_sweep"].append({"block_dim": block_dim, "max_registers": max_registers, "seconds_per_step": t_l,
+                                        "fluid_s": st.get("fluid"), **kernel_resources(sim.fluid_solver)})
+        sim.set_fluid_launch(256, 0)
     return row
