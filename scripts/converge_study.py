@@ -68,7 +68,7 @@ def main(argv=None):
             r = sim.run()
             row = {"scene": a.scene, "boundary": b, "cells_per_diameter": n, "k_m_s": r.k_m_s, "steps": r.steps,
                    "converged": r.converged, "wall_s": round(time.perf_counter() - t, 2), "lattice": list(sim.shape),
-                   "porosity": r.porosity, "tol": a.tol, "device": sim.device.name, "storage": sim.fluid_model.storage,
+                   "porosity": r.porosity, "seed": pk.parameters.get("seed"), "tol": a.tol, "device": sim.device.name, "storage": sim.fluid_model.storage,
                    "precision": sc.get("fluid.precision"), "set": a.set}
             print(json.dumps(row), file=out, flush=True)
     return 0

@@ -3,7 +3,7 @@ lines) and write warp_lbmdem/data/convergence_default_bed.json, which single-lev
 discretisation estimate (warp_lbmdem.convergence.discretisation_estimate_for).
 
 usage: python scripts/fit_convergence_model.py OUT.json [--k-inf-from BOUNDARY | --limit K LO HI BASIS]
-       STUDY.jsonl [...]
+       [--spread SEEDS.jsonl ...] STUDY.jsonl [...]
 
 k_inf is the Richardson extrapolation of the three finest levels (observed order; the expected order 2
 when the three do not converge monotonically); with --k-inf-from every model takes that boundary's
@@ -12,7 +12,10 @@ levels only gets the limit the finest study measured).  a and p are then fitted 
 log(k − k_inf) against log N over the levels with k − k_inf of one sign; where the error changes sign
 between the levels, k − k_inf = a N^-2 + b N^-q (second order, and one higher-order term).  --limit K LO HI BASIS: every
 model takes the bed's measured grid limit K (m/s), known to [LO, HI], for the reason BASIS (written into
-the file's "limit" record, which the default_bed_ladder validation row compares with).
+the file's "limit" record, which the default_bed_ladder validation row compares with).  --spread
+SEEDS.jsonl: studies of several packings of the sand (rows with "seed"); each model gets the measured
+packing-to-packing spread of its relative error per level ("packing_spread"), which the error of a
+correction by the model (run.sample_resolutions = "model") includes.
 """
 
 import json
@@ -72,8 +75,47 @@ def fit(levels, ks, k_inf=None):
     return out
 
 
+#: the level each packing's own grid limit is read at in a study of several packings (--spread): the
+#: parabolic rule at its finest level there (within 0.2 % of the first packing's limit from 24 cells/d50)
+SPREAD_REFERENCE = "interpolated:parabolic"
+
+
+def packing_spread(files):
+    """{boundary: {"levels", "sd_relative", "seeds", "reference"}} from studies of several packings (rows with
+    "seed"): at each level measured on three packings or more, the sample standard deviation over the
+    packings of the level's relative error e = k / k_ref − 1, k_ref the packing's SPREAD_REFERENCE k at its
+    finest level (levels coarser than it only)."""
+    by = defaultdict(dict)  # (boundary, seed) -> {n: k}
+    for f in files:
+        for line in open(f):
+            if line.startswith("{"):
+                r = json.loads(line)
+                by[(r["boundary"], int(r["seed"]))][int(r["cells_per_diameter"])] = r["k_m_s"]
+    ref = {seed: (max(lv), lv[max(lv)]) for (b, seed), lv in by.items() if b == SPREAD_REFERENCE}
+    out = {}
+    for b in sorted({b for b, _ in by}):
+        levels = sorted({n for (bb, seed), lv in by.items() if bb == b and seed in ref for n in lv})
+        rows = {"levels": [], "sd_relative": [], "seeds": [], "reference": f"{SPREAD_REFERENCE} at each packing's "
+                                                                            "finest level"}
+        for n in levels:
+            e = [lv[n] / ref[seed][1] - 1.0 for (bb, seed), lv in sorted(by.items())
+                 if bb == b and seed in ref and n in lv and n < ref[seed][0]]
+            if len(e) >= 3:
+                rows["levels"].append(n)
+                rows["sd_relative"].append(float(np.std(e, ddof=1)))
+                rows["seeds"].append(len(e))
+        if rows["levels"]:
+            out[b] = rows
+    return out
+
+
 def main(argv):
     out, files = argv[0], argv[1:]
+    spread_files = []
+    while "--spread" in files:
+        i = files.index("--spread")
+        spread_files.append(files[i + 1])
+        files = files[:i] + files[i + 2:]
     common = limit = None
     if files and files[0] == "--k-inf-from":
         common, files = files[1], files[2:]
@@ -97,6 +139,9 @@ def main(argv):
             models[b] = fit(list(byn), list(byn.values()), k_inf=None if (b == common and limit is None) else k_common)
             models[b]["devices"] = sorted(meta[b])
             models[b]["k_inf_from"] = "limit" if limit else (common if (common and b != common) else b)
+    for b, sp in packing_spread(spread_files).items():
+        if b in models:
+            models[b]["packing_spread"] = sp
     doc = {"about": "the default bed (scenes/default.toml's packing) at several resolutions, k(N) = k_inf + a N^-p "
                     "per fluid.solid_boundary[:interpolation]; written by scripts/fit_convergence_model.py from "
                     "scripts/converge_study.py runs (docs/accuracy.md)", "models": models}

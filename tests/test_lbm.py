@@ -348,3 +348,20 @@ def test_changed_parameters_take_effect_between_steps(device):
     out = s.run(out, other, 3000)
     u2 = out.velocity_numpy()[0, :, 0, 0]
     assert np.allclose(u2, 2.0 * u1, rtol=1e-3)
+
+
+@pytest.mark.parametrize("precision", ["fp16", "fp32", "fp64"])
+def test_a_uniform_state_is_the_lattice_wide_build_bit_for_bit(precision, device):
+    """FluidModel.state(rho, u) of scalars fills the 19 stored values of one cell on the device (no host copy
+    of the lattice); they are the per-cell build's populations and fields bit for bit, with lattice and
+    fluid storage, at rest and moving (where the fluid storage's solid cells read ρ = 1, u = 0)."""
+    rng = np.random.default_rng(1)
+    solid = rng.random((6, 7, 9)) < 0.3
+    for storage in ("lattice", "fluid"):
+        m = FluidModel(shape=(9, 7, 6), tau=0.8, precision=precision, solid=solid, periodic=(True, True, True),
+                       device=device, storage=storage)
+        for rho, u in ((1.0, (0.0, 0.0, 0.0)), (1.003, (0.01, -0.02, 0.005))):
+            a = m.state(rho=rho, u=u)
+            b = m.state(rho=np.full((6, 7, 9), rho), u=np.broadcast_to(np.array(u), (6, 7, 9, 3)).copy())
+            for k in ("f", "rho", "u"):
+                np.testing.assert_array_equal(getattr(a, k).numpy(), getattr(b, k).numpy(), err_msg=f"{storage} {k}")

@@ -923,10 +923,22 @@ def model_correction(solid_boundary: str, interpolation: str, n: int):
     e = (_model_term(a, p, n) + _model_term(b, q, n)) / k_inf
     half = 0.5 * (float(rng[1]) - float(rng[0])) / k_inf
     resid = float(model.get("residual_rms_relative", float("nan")))
-    u = MODEL_SAFETY * math.hypot(half, resid)
+    # the error differs from packing to packing: its spread measured at this level, or at the nearest coarser
+    # level measured (coarser levels spread more)
+    sp = model.get("packing_spread") or {}
+    at = [(lv, sd) for lv, sd in zip(sp.get("levels", ()), sp.get("sd_relative", ())) if lv <= int(n)]
+    if not at:
+        measured = ", ".join(str(x) for x in sp.get("levels", ())) or "none"
+        return {"error": f"the packing-to-packing spread of the error with {key} is not measured at or below "
+                         f"{n} cells/d50 (measured at: {measured}): each packing's correction would hold an unknown "
+                         f"error"}
+    lv_sd, spread = at[-1]
+    u = MODEL_SAFETY * math.sqrt(half**2 + resid**2 + spread**2)
     if not (math.isfinite(e) and math.isfinite(u)):
         return {"error": f"the measured convergence model for {key} is not usable"}
     return {"relative": float(e), "uncertainty": float(u), "model": key, "levels": [lo, hi],
+            "packing_spread_relative": float(spread),
             "basis": f"the default bed's measured convergence with {key} ({lo}-{hi} cells/d50): the run's k at {n} "
                      f"cells/d50 is {e * 100:+.2f} % from the grid limit; the band's grid part is Fs = {MODEL_SAFETY:g} "
-                     f"× (the limit's half-range {half * 100:.2f} % ⊕ the model's residual {resid * 100:.2f} %)"}
+                     f"× (the limit's half-range {half * 100:.2f} % ⊕ the model's residual {resid * 100:.2f} % ⊕ the "
+                     f"error's spread between packings {spread * 100:.2f} %, measured at {lv_sd} cells/d50)"}

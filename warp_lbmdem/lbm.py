@@ -319,6 +319,8 @@ class FluidModel:
     def state(self, rho=1.0, u=(0.0, 0.0, 0.0)):
         """A new state at equilibrium with density rho and velocity u (scalars or (nz,ny,nx[,3]) arrays)."""
         nx, ny, nz = self.shape
+        if np.ndim(rho) == 0 and np.shape(u) == (3,):
+            return self._uniform_state(float(rho), np.asarray(u, dtype=np.float64))
         rho_a = np.broadcast_to(np.asarray(rho, dtype=np.float64), (nz, ny, nx))
         u_a = np.broadcast_to(np.asarray(u, dtype=np.float64), (nz, ny, nx, 3))
         # f_eq in float64 a block of z-layers at a time (~2^18 cells), straight into the stored form:
@@ -342,6 +344,28 @@ class FluidModel:
             rho_c, u_c = np.where(solid, 1.0, rho_c), np.where(solid[:, None], 0.0, u_c)
         st.rho.assign(wp.array(rho_c, dtype=self.compute_dtype, device=self.device))
         st.u.assign(wp.array(u_c, dtype=st.u.dtype, device=self.device))
+        return st
+
+
+    def _uniform_state(self, rho, u):
+        """state() of one density and velocity everywhere: the 19 stored values of one cell (the same float64
+        arithmetic and rounding as the lattice-wide build) filled on the device, with no host copy of the
+        lattice (a 512³ image's build took minutes on the host)."""
+        g = (equilibrium(np.array([rho]), u.reshape(1, 3)) - _W.reshape(Q, 1)).reshape(Q)
+        vals = (g * self.storage_scale).astype(_NP[self.precision])
+        st = FluidState(self)
+        for q in range(Q):
+            st.f[q].fill_(vals[q].item())
+        C = _NP[self.precision if self.precision == "fp64" else "fp32"]
+        solid_fields = self.fluid_storage and (rho != 1.0 or np.any(u != 0.0))
+        if not solid_fields:
+            st.rho.fill_(C(rho).item())
+            st.u.fill_(tuple(C(x).item() for x in u))
+        else:  # the solid cells read ρ = 1, u = 0 (as a step over the whole lattice writes them)
+            solid = self.solid.reshape(-1)
+            st.rho.assign(wp.array(np.where(solid, 1.0, rho), dtype=self.compute_dtype, device=self.device))
+            st.u.assign(wp.array(np.where(solid[:, None], 0.0, np.broadcast_to(u, (solid.size, 3))),
+                                 dtype=st.u.dtype, device=self.device))
         return st
 
 
