@@ -69,3 +69,31 @@ def device(pytestconfig) -> str:
 def on_cpu(device) -> bool:
     """True on the CPU, where Warp's kernels run in a fixed order: results are bit-identical there."""
     return device == "cpu"
+
+
+EPS = {"fp16": 2.0**-10, "fp32": 2.0**-23, "fp64": 2.0**-52}
+
+
+def reorder_tolerance(precision, steps, terms):
+    """Relative tolerance (of a field's largest magnitude) between two runs of the same arithmetic in another
+    order: a CUDA atomic sum, or two kernels that nvcc contracts into fused multiply-adds differently.  One
+    reordered (or contracted) sum of ``terms`` terms differs by at most about ``terms`` ulps of its largest
+    term; each of ``steps`` steps adds at most that to a cell and the BGK/TRT step does not amplify it
+    (tau > 1/2): steps · terms · eps of the compute precision (fp32 for fp16 storage), plus four fp16 ulps
+    where a changed fp32 value tips fp16's stochastic rounding to the neighbouring value."""
+    tol = steps * terms * EPS["fp64" if precision == "fp64" else "fp32"]
+    return tol + (4.0 * EPS["fp16"] if precision == "fp16" else 0.0)
+
+
+def assert_same_or_close(a, b, on_cpu, tol, what=""):
+    """Bit for bit on the CPU (one thread at a time: the same order); on a GPU within ``tol`` of b's largest
+    magnitude (:func:`reorder_tolerance`)."""
+    import numpy as np
+
+    a, b = np.asarray(a), np.asarray(b)
+    if on_cpu:
+        np.testing.assert_array_equal(a, b, err_msg=what)
+    else:
+        scale = float(np.max(np.abs(b))) if b.size else 0.0
+        np.testing.assert_allclose(a.astype(np.float64), b.astype(np.float64), rtol=0.0, atol=tol * scale,
+                                   err_msg=what)

@@ -12,6 +12,7 @@ from warp_lbmdem import lbm
 from warp_lbmdem.validation import flows
 from warp_lbmdem.kernels.collide_stream import make_step_kernel
 from warp_lbmdem.lbm import FluidModel, FluidSolver
+from conftest import EPS, assert_same_or_close, reorder_tolerance
 from warp_lbmdem.units import LatticeUnits
 
 
@@ -147,7 +148,7 @@ def test_bounce_slots_match_the_pulled_bounce_back(precision, device):
 
 
 @pytest.mark.parametrize("precision", ["fp32", "fp16", "fp64"])
-def test_fluid_storage_matches_the_lattice_storage(precision, device):
+def test_fluid_storage_matches_the_lattice_storage(precision, device, on_cpu):
     """FluidModel(storage="fluid") keeps the populations of the fluid cells only (FluidLayout: column
     r = the r-th fluid cell), finding each pulled node's column from per-row bitmask words.  Over
     a sphere, a solid slab across the periodic x boundary, walls on y (or x), pressure faces on z, a
@@ -185,18 +186,23 @@ def test_fluid_storage_matches_the_lattice_storage(precision, device):
         for threads in (1, 3):
             m_f, flu, tot_f = run("fluid", threads)
             assert flu.f.shape == (19, int(fluid.sum()))
-            np.testing.assert_array_equal(flu.f.numpy(), lat.f.numpy()[:, fluid])
-            np.testing.assert_array_equal(flu.rho.numpy(), lat.rho.numpy())
-            np.testing.assert_array_equal(flu.u.numpy(), lat.u.numpy())
-            assert tot_f[0] == tot_l[0] and np.array_equal(tot_f[1], tot_l[1])
+            # (on a GPU the two storages' kernels are compiled apart, and nvcc fuses their multiply-adds in
+            # its own way: the same sums to the rounding of a reordered sum; the totals are atomic sums)
+            tol = reorder_tolerance(precision, 20, 19)
+            assert_same_or_close(flu.f.numpy(), lat.f.numpy()[:, fluid], on_cpu, tol, "f")
+            assert_same_or_close(flu.rho.numpy(), lat.rho.numpy(), on_cpu, tol, "rho")
+            assert_same_or_close(flu.u.numpy(), lat.u.numpy(), on_cpu, tol, "u")
+            n_cells = int(fluid.sum())
+            assert_same_or_close(tot_f[0], tot_l[0], on_cpu, n_cells * EPS["fp64"] * 4, "mass")
+            assert_same_or_close(tot_f[1], tot_l[1], on_cpu, n_cells * EPS["fp64"] * 4 + tol, "momentum")
     dense = flu.f_lattice()
-    np.testing.assert_array_equal(dense[:, fluid], lat.f.numpy()[:, fluid])
+    np.testing.assert_array_equal(dense[:, fluid], flu.f.numpy())
     assert not dense[:, ~fluid].any()
     np.testing.assert_allclose(flu.f_numpy().reshape(19, -1)[:, ~fluid],
                                np.broadcast_to(np.asarray(lbm.W)[:, None], (19, int((~fluid).sum()))))
     other = m_f.state()
     other.set_f_lattice(lat.f.numpy())
-    np.testing.assert_array_equal(other.f.numpy(), flu.f.numpy())
+    np.testing.assert_array_equal(other.f.numpy(), lat.f.numpy()[:, fluid])
 
 
 def test_fluid_layout_columns_and_bad_storage(device):

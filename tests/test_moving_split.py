@@ -14,28 +14,17 @@ import warp as wp
 from warp_lbmdem.kernels.collide_stream import PSM_SLOTS
 from warp_lbmdem.lbm import FluidSolver
 from warp_lbmdem.validation.cases_coupling import sphere_psm
+from conftest import reorder_tolerance
 
 # the longest sum in one cell's update: the 19 populations into ρ and u, and the grain slots' terms
 TERMS_PER_CELL = 19 + PSM_SLOTS
-EPS = {"fp16": float(np.finfo(np.float16).eps), "fp32": float(np.finfo(np.float32).eps),
-       "fp64": float(np.finfo(np.float64).eps)}
 
 
 def _tolerance(precision, steps):
-    """Absolute tolerance, as a fraction of a field's largest magnitude, between two runs whose sums
-    are added in another order (CUDA atomics, another kernel's instruction order).
-
-    One reordered sum of n terms differs by at most about n ulps of its largest term; every step adds
-    at most one such difference to each cell, and the prescribed grain motion gives the difference
-    nothing to grow on (the BGK/TRT step does not amplify a perturbation for tau > 1/2), so after
-    ``steps`` steps: steps · TERMS_PER_CELL · eps of the compute precision (fp32 for fp16 storage).
-    With fp16 storage a changed fp32 value can tip the stochastic rounding to the neighbouring fp16
-    value: a few fp16 ulps more, which diffuse but do not grow."""
-    compute = "fp64" if precision == "fp64" else "fp32"
-    tol = steps * TERMS_PER_CELL * EPS[compute]
-    if precision == "fp16":
-        tol += 4.0 * EPS["fp16"]
-    return tol
+    """Absolute tolerance, as a fraction of a field's largest magnitude, between two runs whose sums are
+    added in another order (CUDA atomics, another kernel's instruction order): conftest.reorder_tolerance
+    over one cell's longest sum; the prescribed grain motion gives the difference nothing to grow on."""
+    return reorder_tolerance(precision, steps, TERMS_PER_CELL)
 
 
 def _close(a, b, tol):
