@@ -15,6 +15,8 @@ from warp_lbmdem.convergence import CONVERGENCE_DATA
 ROOT = Path(__file__).resolve().parents[1]
 STUDIES = [ROOT / "docs" / "accuracy" / "default_bed_resolution_cpu.jsonl",
            ROOT / "docs" / "accuracy" / "default_bed_resolution_h100.jsonl"]
+# three packings of the default sand (seeds 0, 1, 2) at several levels: each model's packing-to-packing spread
+SEEDS = ROOT / "docs" / "accuracy" / "default_bed_seeds.jsonl"
 DATA = json.loads(CONVERGENCE_DATA.read_text())
 
 
@@ -32,7 +34,8 @@ def test_the_packaged_data_is_the_fit_scripts_output(tmp_path):
     lim = DATA["limit"]
     out = tmp_path / "conv.json"
     subprocess.run([sys.executable, str(ROOT / "scripts" / "fit_convergence_model.py"), str(out), "--limit",
-                    repr(lim["k_m_s"]), *(repr(x) for x in lim["range_m_s"]), lim["basis"], *map(str, STUDIES)],
+                    repr(lim["k_m_s"]), *(repr(x) for x in lim["range_m_s"]), lim["basis"], "--spread", str(SEEDS),
+                    *map(str, STUDIES)],
                    check=True, capture_output=True)
     assert json.loads(out.read_text()) == DATA
 
@@ -61,3 +64,17 @@ def test_each_model_reproduces_its_measured_levels(boundary, tol):
     use = n >= 8  # the coarsest level a run uses
     err = np.abs(pred[use] - k[use]) / m["k_inf"]
     assert err.max() <= tol, dict(zip(n[use].astype(int), np.round(err * 100, 2)))
+
+
+def test_the_packing_spread_is_the_seeds_measured_scatter():
+    """Each model's packing_spread: at every level measured on three packings, the sample standard deviation
+    of k / k_ref − 1, k_ref each packing's parabolic k at its finest level (24 cells/d50)."""
+    rows = [json.loads(line) for line in SEEDS.read_text().splitlines()]
+    ref = {r["seed"]: r["k_m_s"] for r in rows if r["boundary"] == "interpolated:parabolic" and r["cells_per_diameter"] == 24}
+    assert sorted(ref) == [0, 1, 2]
+    for b in ("interpolated:cli", "interpolated:parabolic"):
+        sp = DATA["models"][b]["packing_spread"]
+        for n, sd in zip(sp["levels"], sp["sd_relative"]):
+            e = [r["k_m_s"] / ref[r["seed"]] - 1 for r in rows if r["boundary"] == b and r["cells_per_diameter"] == n]
+            assert sd == pytest.approx(float(np.std(e, ddof=1)), rel=1e-12)
+    assert DATA["models"]["interpolated:parabolic"]["packing_spread"]["levels"] == [12, 16]

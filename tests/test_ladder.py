@@ -299,6 +299,12 @@ def test_the_scene_files_cuda_table_applies_on_a_gpu_only():
         scene_from_dict({"fluid": {"tau": 0.8}, "cuda": {"fluid": {"nope": 1}}})
     with pytest.raises(SceneError, match=r"outside the levels measured"):
         load_scene("default", ["domain.cells_per_diameter=64"], device="cuda:0")
+    with pytest.raises(SceneError, match=r"this sand differs \(particles\.porosity = 0\.45, the default's 0\.4\)"):
+        load_scene("default", ["particles.porosity=0.45"], device="cuda:0")
+    with pytest.raises(SceneError, match=r"size_max_m / size_min_m = 3"):
+        load_scene("default", ["particles.size_max_m=1.5e-3"], device="cuda:0")
+    assert load_scene("default", ["particles.count=600", "particles.size_min_m=1e-3", "particles.size_max_m=2e-3"],
+                      device="cuda:0").run.sample_resolutions == "model"  # (the same sand at another size)
     with pytest.raises(SceneError, match=r"unset run\.resolutions"):
         load_scene("default", ["run.sample_resolutions=model", "run.resolutions=[8, 10, 12]"])
 

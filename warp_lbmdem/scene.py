@@ -889,6 +889,12 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None, explicit=frozenset())
         mc = model_correction(v["fluid.solid_boundary"], v["fluid.interpolation"], v["domain.cells_per_diameter"])
         if "error" in mc:
             raise SceneError(f'run.sample_resolutions = "model": {mc["error"]}')
+        other = _not_the_calibrated_sand(v)
+        if other:
+            raise SceneError('run.sample_resolutions = "model" corrects each packing by the convergence measured on '
+                             f"the default scene's sand, and this sand differs ({other}): its error is not that one's. "
+                             'Set run.sample_resolutions = "first" with run.resolutions (a ladder measures this '
+                             "sand's own convergence)")
     if seeds is not None:
         if len(seeds) < 2 or len(set(seeds)) != len(seeds):
             raise SceneError(f"particles.seeds must be two or more different seeds (integers ≥ 0), got {list(seeds)}")
@@ -1093,6 +1099,25 @@ def _build(values: dict[str, Any], source: str | None) -> Scene:
 #: the scene file's table of values for a run on a CUDA device (the plan a GPU affords: finer levels, more
 #: packings); it holds sections and keys as the file does, and replaces those keys there before overrides
 DEVICE_TABLE = "cuda"
+
+
+def _not_the_calibrated_sand(v) -> str:
+    """How a scene's sand differs from the default scene's, on which the convergence model is measured: the
+    grading's shape (size_max / size_min, no sieve curve), the target porosity (within 0.005) and periodic
+    sides; "" when it is that sand (any grain count, size scale or material)."""
+    ref = tomllib.loads(packaged_scene_path("default").read_text())
+    rp, rd = ref.get("particles", {}), ref.get("domain", {})
+    out = []
+    ratio, ref_ratio = v["particles.size_max_m"] / v["particles.size_min_m"], rp["size_max_m"] / rp["size_min_m"]
+    if abs(ratio / ref_ratio - 1.0) > 1e-9:
+        out.append(f"particles.size_max_m / size_min_m = {ratio:.4g}, the default's {ref_ratio:.4g}")
+    if v["particles.sieve_sizes_m"] is not None:
+        out.append("a sieve curve (particles.sieve_sizes_m), the default's one size class")
+    if abs(v["particles.porosity"] - rp["porosity"]) > 0.005:
+        out.append(f"particles.porosity = {v['particles.porosity']:g}, the default's {rp['porosity']:g}")
+    if v["domain.lateral"] != rd.get("lateral", "periodic"):
+        out.append(f"domain.lateral = {v['domain.lateral']!r}, the default's {rd.get('lateral')!r}")
+    return "; ".join(out)
 
 
 def _device_table(data: Mapping) -> dict[str, Any]:
