@@ -285,10 +285,11 @@ def test_the_scene_files_cuda_table_applies_on_a_gpu_only():
     """The default scene's [cuda] table (eight packings at 16 cells/d50, parabolic rule, the measured model)
     replaces the file's keys on a CUDA device; an override still wins; its keys are checked on every device."""
     from warp_lbmdem.errors import SceneError
-    from warp_lbmdem.scene import load_scene, scene_from_dict
+    from warp_lbmdem.scene import check_model_plan, load_scene, scene_from_dict
 
     cpu, gpu = load_scene("default", device="cpu"), load_scene("default", device="cuda:0")
-    assert (cpu.fluid.interpolation, cpu.run.sample_resolutions, cpu.run.resolutions) == ("cli", "first", (8, 10, 12))
+    assert (cpu.fluid.interpolation, cpu.run.sample_resolutions, cpu.domain.cells_per_diameter) == ("cli", "model", 8)
+    assert cpu.run.resolutions is None and len(cpu.particles.seeds) == len(cpu.particles.seeds_deposition_s) == 5
     assert (gpu.fluid.interpolation, gpu.domain.cells_per_diameter, gpu.run.sample_resolutions) == ("parabolic", 16, "model")
     assert gpu.run.resolutions is None and len(gpu.particles.seeds) == len(gpu.particles.seeds_deposition_s) == 8
     assert load_scene("default") == cpu  # (no device named: the file's own keys)
@@ -297,14 +298,19 @@ def test_the_scene_files_cuda_table_applies_on_a_gpu_only():
     assert one.particles.seeds is None and one.run.sample_resolutions == "each"
     with pytest.raises(SceneError, match=r"fluid\.nope.*in \[cuda\]"):
         scene_from_dict({"fluid": {"tau": 0.8}, "cuda": {"fluid": {"nope": 1}}})
-    with pytest.raises(SceneError, match=r"outside the levels measured"):
-        load_scene("default", ["domain.cells_per_diameter=64"], device="cuda:0")
-    with pytest.raises(SceneError, match=r"this sand differs \(particles\.porosity = 0\.45, the default's 0\.4\)"):
-        load_scene("default", ["particles.porosity=0.45"], device="cuda:0")
-    with pytest.raises(SceneError, match=r"size_max_m / size_min_m = 3"):
-        load_scene("default", ["particles.size_max_m=1.5e-3"], device="cuda:0")
-    assert load_scene("default", ["particles.count=600", "particles.size_min_m=1e-3", "particles.size_max_m=2e-3"],
-                      device="cuda:0").run.sample_resolutions == "model"  # (the same sand at another size)
+    # the plan is checked where it runs (lbmdem run, --plan), not on load: a Simulation of one bed does not use it
+    for over, needle in ((["domain.cells_per_diameter=64"], r"outside the levels measured.*or run one packing with --single"),
+                         (["particles.porosity=0.45"], r"this sand differs \(particles\.porosity = 0\.45, the default's 0\.4\)"),
+                         (["particles.size_max_m=1.5e-3"], r"size_max_m / size_min_m = 3"),
+                         (["fluid.solid_boundary=psm"], r"spread of the error with psm is not measured")):
+        sc = load_scene("default", over, device="cuda:0")
+        with pytest.raises(SceneError, match=needle):
+            check_model_plan(sc)
+    assert check_model_plan(load_scene("default", ["particles.count=600", "particles.size_min_m=1e-3",
+                                                   "particles.size_max_m=2e-3"], device="cuda:0"))["model"] \
+        == "interpolated:parabolic"  # (the same sand at another size)
+    lad = load_scene("default", ["run.resolutions=[8, 10, 12]"])  # a ladder asked for: on the first packing
+    assert lad.run.sample_resolutions == "first" and lad.particles.seeds == (0, 1, 2, 3, 4)
     with pytest.raises(SceneError, match=r"unset run\.resolutions"):
         load_scene("default", ["run.sample_resolutions=model", "run.resolutions=[8, 10, 12]"])
 
@@ -374,7 +380,7 @@ def test_progress_names_the_level(tmp_path, capsys):
 
 @pytest.mark.parametrize("over", [["particles.seed=4"], ["particles.frozen=false"], ["scene.kind=fluidization"]])
 def test_an_override_to_one_bed_takes_the_scene_files_seeds_away(over):
-    """The default scene packs three seeds; an override that makes it one bed (its seed, moving grains, another
+    """The default scene packs five seeds; an override that makes it one bed (its seed, moving grains, another
     kind) runs that bed, and overriding the seeds drops the file's calibrations of its own seeds."""
     sc = load_scene("default", overrides=over)
     assert sc.particles.seeds is None and sc.particles.seeds_deposition_s is None
@@ -383,4 +389,4 @@ def test_an_override_to_one_bed_takes_the_scene_files_seeds_away(over):
         else None
     if both is not None:
         assert both.particles.seeds == (4, 5) and both.particles.seeds_deposition_s is None
-    assert load_scene("default").particles.seeds == (0, 1, 2)
+    assert load_scene("default").particles.seeds == (0, 1, 2, 3, 4)

@@ -18,7 +18,12 @@ from warp_lbmdem.simulation import Simulation
 
 # the default scene on coarser levels: its three packings (each one deposition, from its calibration), the
 # ladder at 5 and 6 cells per d50 on the first; the packaged scene as it ships is the slow test below
-SMALL_DEFAULT = ["--set", "run.resolutions=[5, 6]", "--set", "run.max_steps=300", "--set", "run.min_steps=300"]
+# the default sand's first three packings (with their calibrations) through the first packing's ladder, on
+# coarser levels and shortened
+SMALL_DEFAULT = ["--set", "particles.seeds=[0, 1, 2]", "--set",
+                 "particles.seeds_deposition_s=[0.357153710561809, 0.3827585799434381, 0.3463276043474858]",
+                 "--set", "run.sample_resolutions=first", "--set", "run.resolutions=[5, 6]", "--set", "run.max_steps=300",
+                 "--set", "run.min_steps=300"]
 
 
 @pytest.fixture(scope="module")
@@ -254,6 +259,31 @@ def test_sample_set_with_the_ladder_on_the_first_packing(default_set):
     line = samples_line(s)
     assert "mean of 3 packings" in line and "sampling ±" in line and "grid ±" in line
     assert (out / "resolution_ladder.png").is_file()  # the first packing's pictures at the top
+
+
+def test_the_default_plan_takes_each_packing_to_the_limit_by_the_measured_model(tmp_path, capsys):
+    """The default scene's plan (run.sample_resolutions = "model") through the CLI, on two of its packings and
+    shortened: each packing's one level at 8 cells/d50 divided by 1 + e of the measured model, the grid part
+    that correction's uncertainty, and the printed line naming both parts."""
+    from warp_lbmdem.convergence import model_correction
+
+    out = tmp_path / "m"
+    rc = main(["run", "--out", str(out), "--quiet", "--set", "particles.seeds=[0, 1]", "--set",
+               "particles.seeds_deposition_s=[0.357153710561809, 0.3827585799434381]", "--set", "run.max_steps=300",
+               "--set", "run.min_steps=300", "--set", "run.output_frames=0"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    mc = model_correction("interpolated", "cli", 8)
+    d = json.loads((out / "results.json").read_text())
+    ks = []
+    for seed in (0, 1):
+        one = json.loads((out / "samples" / f"seed_{seed}" / "results.json").read_text())
+        assert one["scene_resolved"]["domain"]["cells_per_diameter"] == 8 and "ladder" not in (one.get("extra") or {})
+        ks.append(one["k_m_s"] / (1 + mc["relative"]))
+    assert [p["k_m_s"] for p in d["extra"]["samples"]["samples"]] == pytest.approx(ks, rel=1e-12)
+    assert d["k_m_s"] == pytest.approx(np.mean(ks), rel=1e-12)
+    assert d["k_uncertainty"]["grid_relative"] == pytest.approx(mc["uncertainty"], rel=1e-9)
+    assert "mean of 2 packings" in printed and f"grid ±{mc['uncertainty'] * 100:.1f} %" in printed
 
 
 def test_a_resumed_sample_set_keeps_only_samples_that_ran_what_it_asks(default_set, tmp_path):

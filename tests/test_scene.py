@@ -75,8 +75,8 @@ def test_scene_values_match_their_purpose():
     assert min(fl.flow.gradients) < fl.critical_gradient < max(fl.flow.gradients)
     d = load_scene("default")
     assert d.kind == "permeability" and d.domain.cells_per_diameter == 8 and d.run.max_steps <= 5000
-    # the default prints the grid-converged k: a ladder whose first level is cells_per_diameter, the sharp boundary
-    assert d.run.resolutions == (8, 10, 12) and d.fluid.solid_boundary == "interpolated"
+    # the default prints the grid-converged k: each packing's level taken to the limit by the measured model
+    assert d.run.resolutions is None and d.run.sample_resolutions == "model" and d.fluid.solid_boundary == "interpolated"
     assert d.fluid.interpolation == "cli" and d.particles.deposition_s is not None
     for name in ("default", "permeability_n039", "permeability_n046", "packing", "fluidization"):
         p = load_scene(name).particles

@@ -67,6 +67,10 @@ def single_scene(scene):
 def _check_generated_bed(scene):
     """A generated packing's grain count against the bed it must make (simulation.check_packable), for
     every seed the run packs; a packing file or a scene without grains: nothing to check."""
+    if scene.particles.seeds is not None and scene.run.sample_resolutions == "model":
+        from .scene import check_model_plan
+
+        check_model_plan(scene)
     if scene.kind not in ("permeability", "fluidization", "packing") or scene.particles.source != "generate":
         return
     from .simulation import check_packable

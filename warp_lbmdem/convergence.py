@@ -891,14 +891,17 @@ def discretisation_estimate_for(scene, n=None):
                                     f"lbmdem run --converge measures this sample's own", "model": key}
 
 
-#: Roache's safety factor for an error measured by a study in the asymptotic range (Fs of the GCI)
-MODEL_SAFETY = 1.25
+#: the coverage factor of the model correction's standard uncertainties (its residual, the error's spread
+#: between packings): about 95 %, as the band's sampling part
+MODEL_COVERAGE = 2.0
 
 
 def model_correction(solid_boundary: str, interpolation: str, n: int):
     """The measured convergence model's correction of a run at n cells/d50 to the grid limit
     (``run.sample_resolutions = "model"``): {"relative": e (k_run = k_inf (1 + e)), "uncertainty": u
-    (relative half-width, Fs × √(the limit's half-range² + the model's residual rms²)), "model",
+    (relative half-width, √(the limit's half-range² + (2 × the model's residual rms)² + (2 × the error's
+    standard deviation between packings)²): about 95 %, the residual and the spread being standard
+    deviations, the limit's range a bound), "packing_spread_relative", "model",
     "levels", "basis"}, or {"error": why it cannot be used} (no model for the boundary, n outside the
     measured levels, no measured limit)."""
     key = f"interpolated:{interpolation}" if solid_boundary == "interpolated" else solid_boundary
@@ -933,12 +936,13 @@ def model_correction(solid_boundary: str, interpolation: str, n: int):
                          f"{n} cells/d50 (measured at: {measured}): each packing's correction would hold an unknown "
                          f"error"}
     lv_sd, spread = at[-1]
-    u = MODEL_SAFETY * math.sqrt(half**2 + resid**2 + spread**2)
+    u = math.sqrt(half**2 + (MODEL_COVERAGE * resid) ** 2 + (MODEL_COVERAGE * spread) ** 2)
     if not (math.isfinite(e) and math.isfinite(u)):
         return {"error": f"the measured convergence model for {key} is not usable"}
     return {"relative": float(e), "uncertainty": float(u), "model": key, "levels": [lo, hi],
             "packing_spread_relative": float(spread),
             "basis": f"the default bed's measured convergence with {key} ({lo}-{hi} cells/d50): the run's k at {n} "
-                     f"cells/d50 is {e * 100:+.2f} % from the grid limit; the band's grid part is Fs = {MODEL_SAFETY:g} "
-                     f"× (the limit's half-range {half * 100:.2f} % ⊕ the model's residual {resid * 100:.2f} % ⊕ the "
-                     f"error's spread between packings {spread * 100:.2f} %, measured at {lv_sd} cells/d50)"}
+                     f"cells/d50 is {e * 100:+.2f} % from the grid limit; the band's grid part is the limit's half-range "
+                     f"{half * 100:.2f} % ⊕ {MODEL_COVERAGE:g} × the model's residual {resid * 100:.2f} % ⊕ "
+                     f"{MODEL_COVERAGE:g} × the error's spread between packings {spread * 100:.2f} % (measured at "
+                     f"{lv_sd} cells/d50)"}

@@ -477,6 +477,9 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
 
     log = log or (lambda msg: None)
     seeds = list(scene.particles.seeds)
+    from .scene import check_model_plan
+
+    mc = check_model_plan(scene) if scene.run.sample_resolutions == "model" else None
     lead = is_lead()
     folder = RunFolder(out_dir, resume=resume and lead, overwrite=overwrite, start=False, lock=lock and lead,
                        log=log)  # (other ranks: scratch)
@@ -558,12 +561,6 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
                         "k_band_m_s": band, "kept_from_earlier_run": False, "levels": levels,
                         "converged": bool(res.converged)})
             last = res
-        mc = None
-        if scene.run.sample_resolutions == "model":
-            from .convergence import model_correction
-
-            mc = model_correction(scene.fluid.solid_boundary, scene.fluid.interpolation,
-                                  scene.domain.cells_per_diameter)
         per = _sample_k(per, n0, mc)
         begin()  # (every sample kept: the folder starts here)
         summary = samples_summary(per)

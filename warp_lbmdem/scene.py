@@ -270,7 +270,7 @@ _FIELDS = [
     _num("flow.gradient_steps", "float_list", None, "Fluidization: hydraulic gradients applied one after the other (each run to steady state).", gt=0, le=50),
     _enum("flow.direction", ("forward", "backward"), "Flow towards +flow_axis (forward) or −flow_axis (backward); with flow_axis = z, forward is upward."),
     # [run]
-    _enum("run.sample_resolutions", ("each", "first", "model"), "With particles.seeds: \"each\" runs the ladder of run.resolutions on every packing; \"first\" runs it on the first seed's packing only and every other packing at the ladder's coarsest level, each taken to the grid limit by the first packing's ratio of extrapolated to coarsest-level k (the grid's relative error is a property of the sand's geometry, not of one packing): the same sampling error for a fraction of the cost; \"model\" runs every packing at domain.cells_per_diameter only (no run.resolutions), each taken to the grid limit by the default bed's measured convergence of the boundary model (warp_lbmdem/data/convergence_default_bed.json, within its measured levels), the grid part of the band that model's uncertainty (its limit's range and its residual, Fs = 1.25)."),
+    _enum("run.sample_resolutions", ("each", "first", "model"), "With particles.seeds: \"each\" runs the ladder of run.resolutions on every packing; \"first\" runs it on the first seed's packing only and every other packing at the ladder's coarsest level, each taken to the grid limit by the first packing's ratio of extrapolated to coarsest-level k (the grid's relative error is a property of the sand's geometry, not of one packing): the same sampling error for a fraction of the cost; \"model\" runs every packing at domain.cells_per_diameter only (no run.resolutions), each taken to the grid limit by the default bed's measured convergence of the boundary model (warp_lbmdem/data/convergence_default_bed.json, within its measured levels), the grid part of the band that correction's uncertainty (the limit's range, the model's residual and the error's measured spread between packings, about 95 %); only for the sand the model is measured on (the default scene's grading shape and porosity)."),
     _num("run.resolutions", "int_list", None, "Resolution ladder of `lbmdem run` (permeability of frozen grains, sphere_array, image): cells per diameter of each level (4..64; for scene.kind = \"image\" image.cells_per_voxel of each level, 1..8), run coarse to fine on the same packing (each level starts from the coarser level's steady field); results.json then reports every level's k, the observed order, the Richardson-extrapolated k and the Grid Convergence Index of the finest level. Without it (or with --single, or from Python's Simulation) one level runs at domain.cells_per_diameter.", ge=1, le=64),
     _num("run.max_steps", "int", 20000, "Maximum fluid steps (per gradient step in fluidization).", ge=1),
     _num("run.min_steps", "int", 500, "Fluid steps before convergence may stop the run.", ge=0),
@@ -884,17 +884,7 @@ def _cross_check(v: dict[str, Any], base_dir: Path | None, explicit=frozenset())
         if res is not None:
             raise SceneError('run.sample_resolutions = "model" runs each packing at domain.cells_per_diameter only: '
                              f"unset run.resolutions (got {list(res)}), or use \"first\" / \"each\" for a ladder")
-        from .convergence import model_correction
 
-        mc = model_correction(v["fluid.solid_boundary"], v["fluid.interpolation"], v["domain.cells_per_diameter"])
-        if "error" in mc:
-            raise SceneError(f'run.sample_resolutions = "model": {mc["error"]}')
-        other = _not_the_calibrated_sand(v)
-        if other:
-            raise SceneError('run.sample_resolutions = "model" corrects each packing by the convergence measured on '
-                             f"the default scene's sand, and this sand differs ({other}): its error is not that one's. "
-                             'Set run.sample_resolutions = "first" with run.resolutions (a ladder measures this '
-                             "sand's own convergence)")
     if seeds is not None:
         if len(seeds) < 2 or len(set(seeds)) != len(seeds):
             raise SceneError(f"particles.seeds must be two or more different seeds (integers ≥ 0), got {list(seeds)}")
@@ -1101,6 +1091,29 @@ def _build(values: dict[str, Any], source: str | None) -> Scene:
 DEVICE_TABLE = "cuda"
 
 
+def check_model_plan(scene):
+    """``run.sample_resolutions = "model"`` with particles.seeds: the measured model applies to this scene's
+    boundary, level and sand, else a SceneError saying why and what runs instead.  Checked when the plan runs
+    (``lbmdem run``, ``--plan``), before any packing is made, not when a scene is loaded: a Simulation of one
+    of its beds does not use the plan.  Returns the model correction (convergence.model_correction)."""
+    from .convergence import model_correction
+
+    f, n = scene.fluid, scene.domain.cells_per_diameter
+    instead = ('set run.sample_resolutions = "first" with run.resolutions (a ladder on the first packing measures '
+               "this sand's own convergence), or run one packing with --single")
+    mc = model_correction(f.solid_boundary, f.interpolation, n)
+    if "error" in mc:
+        raise SceneError(f'run.sample_resolutions = "model": {mc["error"]}; {instead}')
+    v = {k: scene.get(k) for k in ("particles.size_min_m", "particles.size_max_m", "particles.sieve_sizes_m",
+                                   "particles.porosity", "domain.lateral")}
+    other = _not_the_calibrated_sand(v)
+    if other:
+        raise SceneError('run.sample_resolutions = "model" corrects each packing by the convergence measured on '
+                         f"the default scene's sand, and this sand differs ({other}): its error is not that one's; "
+                         + instead)
+    return mc
+
+
 def _not_the_calibrated_sand(v) -> str:
     """How a scene's sand differs from the default scene's, on which the convergence model is measured: the
     grading's shape (size_max / size_min, no sieve curve), the target porosity (within 0.005) and periodic
@@ -1217,6 +1230,9 @@ def scene_from_dict(data: Mapping, overrides=None, *, source: str | None = None,
             flat.pop(key, None)
     if over.get("run.sample_resolutions") == "model" and "run.resolutions" not in overridden:
         flat.pop("run.resolutions", None)  # (each packing at its one level: the file's ladder goes)
+    if over.get("run.resolutions") is not None and flat.get("run.sample_resolutions") == "model" \
+            and "run.sample_resolutions" not in overridden:
+        flat["run.sample_resolutions"] = "first"  # (a ladder asked for: it runs on the first packing)
     if "particles.seeds" in overridden and "particles.seeds_deposition_s" not in overridden:
         flat.pop("particles.seeds_deposition_s", None)  # (the scene file's calibrations are its own seeds')
     if "particles.seeds" in overridden and "particles.seeds" not in flat and "run.sample_resolutions" not in overridden:

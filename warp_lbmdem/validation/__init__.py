@@ -589,7 +589,9 @@ def _default_bed_ladder(quick, device, precision):
     src = (f"the same bed's grid limit, {lo_lim:.5g}-{hi_lim:.5g} m/s: three boundary rules at 48 cells/d50 and "
            "the CLI's Richardson extrapolation through 48/64 (warp_lbmdem/data/convergence_default_bed.json)")
     t0 = time.perf_counter()
-    sc = load_scene("default", overrides=["run.output_frames=0", f"fluid.precision={_p(precision)}"])
+    # (the first packing alone, with the scene file's calibration of it, through the ladder)
+    sc = load_scene("default", overrides={"run.output_frames": 0, "fluid.precision": _p(precision),
+                                          "particles.seeds": None, "run.resolutions": [8, 10, 12]})
     with tempfile.TemporaryDirectory() as tmp:
         res, _ = run_ladder(sc, Path(tmp) / "ladder", device=device, progress=False)
     lad = res.extra["ladder"]
