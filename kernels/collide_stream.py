@@ -11,7 +11,7 @@ offsets a slab so that the CPU can launch slabs from a thread pool) or, with ``c
 t-th cell of a list of the fluid cells.  The kernel splits the cell index into (x, y, z) with
 float reciprocals (:func:`div_small`): a 3-D launch would have Warp divide the thread index
 by the launch dimensions with integer divisions, about a tenth of the fp16 kernel's
-instructions, which bound it (docs/performance.md entry 14).
+instructions, which bound it (docs/performance.md, "Optimisations tried").
 
 A kernel is specialised at build time (``wp.static``) on a :class:`StepConfig`: the
 branches a scene does not need (solid flags, pressure faces, forcing, PSM, macroscopic
@@ -216,7 +216,7 @@ def make_step_kernel(cfg: StepConfig):
     constants below, or an operator chosen here, as the collision is); a new boundary is one more
     operator on the pulled populations ``g`` between the pull and the moments, as ``zou_he_faces``
     is.  The operators are forced inline, and nvcc makes the same code of them as of the one body
-    they replace (scripts/kernel_sass.py; docs/kernel_operators.md): mind the order of statements
+    they replace (tools/kernel_sass.py; docs/kernel_operators.md): mind the order of statements
     around ``and`` / ``or`` (Warp branches on them) and of integer index sums, which steer it."""
     S = cfg.storage_dtype
     C = cfg.compute_dtype
@@ -299,7 +299,7 @@ def make_step_kernel(cfg: StepConfig):
     # f[q, cell] of a contiguous (Q, n) array as one 32-bit flat index q·n + cell (19 n < 2^31): the
     # address is one multiply-add on the data pointer.  Warp's own 2-D index multiplies both
     # indices by the array's runtime strides in 64 bits and wraps negative indices, about a
-    # fifth of the empty-box kernel's instructions (docs/performance.md entry 15).
+    # fifth of the empty-box kernel's instructions (docs/performance.md, "Optimisations tried").
     @wp.func_native("return a.data[i];")
     def load_flat(a: wp.array2d(dtype=S), i: int) -> S:
         ...
@@ -451,7 +451,7 @@ def make_step_kernel(cfg: StepConfig):
                     rho_out[cell] = C(1.0)
                     u_out[cell] = V3()
                 if wp.static(SOLID_WRITE):
-                    # probe (scripts/gpu_frozen_probe.py): full 32-byte sectors of writes around grains
+                    # probe (benchmarks/gpu_frozen_probe.py): full 32-byte sectors of writes around grains
                     for q in range(Q):
                         store_pop(f_out, q, cell, n_cells, S(0.0))
         return lm, fl, skip
@@ -596,7 +596,7 @@ def make_step_kernel(cfg: StepConfig):
         fluid cells before its row's bitmask word, in the word's high half, plus the set bits below
         it), and whether the link bounces back (it does already, or the node is solid: a clear bit;
         not a Zou-He face's unknown).  One 8-byte load per pulled node: on the H200 this beats one
-        word per pulled row (docs/performance.md entry 26: 0.348 against 0.403 ms a step, default
+        word per pulled row (docs/performance.md, "Optimisations tried": 0.348 against 0.403 ms a step, default
         bed at 36 cells/d), whose ranks stay live."""
         word = row_words[(cz * ny + cy) * words_per_row + (cx >> 5)]
         mw = wp.uint32(word & wp.uint64(0xFFFFFFFF))
@@ -1331,7 +1331,7 @@ def make_step_kernel(cfg: StepConfig):
             # below) / ulp: unbiased, exact for normal fp16 values (with the 2^12 scale, all
             # |f - w| > 1.5e-8).  One hashed 32-bit number per cell; population q takes the top 13
             # bits of it times an odd constant (a bijection, so each is uniform).  Four operations per
-            # population (docs/performance.md entries 7, 14 and 15: fp16 storage is bound by
+            # population (docs/performance.md, "Optimisations tried": fp16 storage is bound by
             # instruction issue)
             hc = cell
             if wp.static(cfg.global_hash):

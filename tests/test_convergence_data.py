@@ -33,7 +33,7 @@ def _levels(boundary):
 def test_the_packaged_data_is_the_fit_scripts_output(tmp_path):
     lim = DATA["limit"]
     out = tmp_path / "conv.json"
-    subprocess.run([sys.executable, str(ROOT / "scripts" / "fit_convergence_model.py"), str(out), "--limit",
+    subprocess.run([sys.executable, str(ROOT / "tools" / "fit_convergence_model.py"), str(out), "--limit",
                     repr(lim["k_m_s"]), *(repr(x) for x in lim["range_m_s"]), lim["basis"], "--spread", str(SEEDS),
                     *map(str, STUDIES)],
                    check=True, capture_output=True)

@@ -26,7 +26,7 @@ def _cmd_info(args):
     return EXIT_OK
 
 
-# `bench all` on CUDA: the sizes the performance targets are stated at (issue 8: 256³ box, 10⁶
+# `bench all` on CUDA: the sizes the performance targets are stated at (256³ box, 10⁶
 # frictional spheres, the default bed at 36 cells/d for the frozen-bed ratio, 50 k-grain fluidisation)
 CUDA_SIZES = {"size": 256, "particles": 1_000_000, "cells_per_diameter": 36, "steps": 40}
 CPU_SIZES = {"size": 64, "particles": 10_000, "cells_per_diameter": 8, "steps": 20}
@@ -81,7 +81,7 @@ def _cmd_bench(args):
                                         device=args.device, packing=args.packing, bed=args.bed,
                                         storage=args.storage, solid_boundary=args.solid_boundary))
     if what in ("fluidization", "all"):
-        # the issue's realistic size on a GPU (50 k grains, 9 cells/d50: ~37 M cells); CPU-sized otherwise
+        # the realistic fluidisation size on a GPU (50 k grains, 9 cells/d50: ~37 M cells); CPU-sized otherwise
         grains = args.grains if args.grains is not None else (50_000 if cuda else 400)
         cpd = args.fluid_cells_per_diameter if args.fluid_cells_per_diameter else (9 if cuda else 6)
         rows.append(bench.bench_fluidization(grains=grains, cells_per_diameter=cpd, steps=n["steps"],

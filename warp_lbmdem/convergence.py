@@ -824,7 +824,7 @@ def prolong_field(values, origin_coarse, dx_coarse, shape_fine, origin_fine, dx_
 
 
 # ---------------------------------------------------------------------------- single levels
-# the default bed's measured convergence per boundary model (scripts/fit_convergence_model.py writes it
+# the default bed's measured convergence per boundary model (tools/fit_convergence_model.py writes it
 # from levels of 6 to 64 cells/d on the CPU and an H100, docs/accuracy.md), as k(N) = k_inf + a N^-p
 # [+ b N^-q], k_inf the bed's measured grid limit (its "limit" record)
 CONVERGENCE_DATA = Path(__file__).parent / "data" / "convergence_default_bed.json"

@@ -490,11 +490,11 @@ class FluidSolver:
     """
 
     # off: the frozen default bed at 36 cells/d steps slower over the list than over the lattice
-    # (H200 0.840 against 0.807 ms; H100 0.994 against 0.774 ms; docs/performance.md, entries 13, 21)
+    # (H200 0.840 against 0.807 ms; H100 0.994 against 0.774 ms; docs/performance.md, "Optimisations tried")
     compact_default = False
     # off: storing the bounce-back in the solid nodes' slots (so that the pull's loads need not wait
     # for the link mask) made the frozen bed's kernel slower on an H100, 1.000 against 0.774 ms
-    # (docs/performance.md, entries 19, 21); kept as an option, bit-identical to the pull
+    # (docs/performance.md, "Optimisations tried"); kept as an option, bit-identical to the pull
     bounce_slots_default = False
     # moving grains step in one fused kernel: the split into three kernels (a lean one over the cells with
     # no partially saturated entry, one over the placeholders, one over the other entries) is bit-identical

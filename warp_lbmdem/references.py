@@ -27,7 +27,7 @@ _DATA = Path(__file__).resolve().parent / "data"
 # waLBerla's SettlingSphere benchmark quotes them).  Where a digitised history is at hand ("file": the
 # sphere's measured vertical velocity; "position_file": its gap to the floor), "window_s" is the span
 # it is compared over (after the first samples, before the floor).  "history_checked": the velocity record
-# is held to the 5 % (validation) because its largest speed agrees with the paper's own u_max
+# is held to the 5 % target (validation) because its largest speed agrees with the paper's own u_max
 # within 1 % (E3 −0.6 %, E4 +0.7 %); E1's and E2's records reach 6.4 % and 4.4 % above it, and are
 # compared and reported only.
 _TEN_CATE_BOX = {"diameter_m": 0.015, "solid_density_kg_m3": 1120.0, "box_m": (0.100, 0.100, 0.160),

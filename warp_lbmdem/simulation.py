@@ -280,7 +280,7 @@ class Simulation:
         self.hydraulic_gradient_target = gradient
 
     # fluid.storage = "auto" around frozen grains: "fluid" (only the fluid cells' populations stored)
-    # where it measured faster, per device type (docs/performance.md, entries 23 and 26: on an H200
+    # where it measured faster, per device type (docs/performance.md, "Optimisations tried": on an H200
     # the default bed at 36 cells/d takes 0.35 ms a step against 0.64 ms with every cell stored; on
     # a 2-core CPU it is 10-17 % slower)
     fluid_storage_auto = {"cpu": "lattice", "cuda": "fluid"}

@@ -1,4 +1,4 @@
-"""Representative volume of a segmented image (``lbmdem rev``, issue 45 item 3).
+"""Representative volume of a segmented image (``lbmdem rev``).
 
 k and porosity of sub-volumes of growing size cut from an image scene's sample (scene.kind = "image"):
 for each size s (cube edge in voxels) the cube centred in the image and, where the image holds more

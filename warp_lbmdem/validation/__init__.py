@@ -53,7 +53,7 @@ TOLERANCE_SCALE_ENV = "LBMDEM_VALIDATE_TOLERANCE_SCALE"
 # modules that register further cases with @case (imported by registry()); append yours here
 CASE_MODULES: list[str] = ["warp_lbmdem.validation.cases_moving"]
 
-# cases the issue asks for whose physics is not in the package yet (selecting one is an input error)
+# cases the validation plan names whose physics is not in the package yet (selecting one is an input error)
 PLANNED: dict[str, str] = {}
 
 

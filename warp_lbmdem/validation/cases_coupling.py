@@ -239,7 +239,7 @@ def hasimoto_K(phi):
 def cubic_array_scene(arrangement, solid_fraction, cells_per_diameter, precision="fp32", extra=()):
     """The scene sphere_array_sc as a simple, body- or face-centred array at a solid fraction and
     resolution, with the interpolated boundary (CLI), TRT τ 1, no output frames: the runs compared with
-    references.dilute_array_drag (validate's cubic_arrays_dilute, scripts/cubic_arrays.py)."""
+    references.dilute_array_drag (validate's cubic_arrays_dilute, tools/cubic_arrays.py)."""
     from ..scene import load_scene
 
     return load_scene("sphere_array_sc", [f"particles.arrangement='{arrangement}'",

@@ -38,10 +38,10 @@ SETTLING_OILS = {
 }
 # (the τ of each gives Ma ≈ 0.05 at 9 cells/d, as E4's 0.53 does.)  The case settling_sphere_re runs
 # them at 6 cells/d with --quick, checked against the 10 % a coarse run gives (docs/accuracy.md), and
-# at 12 cells/d in full, against the issue's 3 %
+# at 12 cells/d in full, against the 3 % target
 SETTLING_RE_QUICK_TOL = 0.10
 SETTLING_RE_FULL_CPD = 12
-# the time (s) E4's fall takes to pass its history's window (scripts/ten_cate.py runs that long)
+# the time (s) E4's fall takes to pass its history's window (tools/ten_cate.py runs that long)
 SETTLING_E4_FALL_S = 1.2
 
 
@@ -52,13 +52,13 @@ def settling_steps(overrides, t_s):
     u = LatticeUnits.from_grain(2.0 * sc.particles.radius_m, sc.domain.cells_per_diameter,
                                 nu=sc.fluid.kinematic_viscosity_m2_s, tau=sc.fluid.tau)
     return math.ceil(t_s / u.dt), u.dt
-# tolerances: the issue's targets against the experiment (largest speed 3 %, history 5 %); the drag
+# tolerances: the targets against the experiment (largest speed 3 %, history 5 %); the drag
 # law is a secondary check (it is not a measurement in this box: the correlation reads 13-20 % below
 # ten Cate's measured speeds)
 SETTLING_MAX_TOL = 0.03
 SETTLING_HISTORY_TOL = 0.05
 SETTLING_DRAG_LAW_TOL = 0.20
-# the fluidisation onset against Terzaghi's i_c (issue 46's target)
+# the fluidisation onset against Terzaghi's i_c (a 5 % target)
 FLUIDIZATION_ONSET_TOL = 0.05
 
 
@@ -123,7 +123,7 @@ def run_fluidization(quick=True, device=None, precision=None, packing=None):
 
     Onset: the gradient across the bed (the head lost over the column divided by the bed's height)
     at which the coupled lift on the (not yet expanded) bed reaches its submerged weight, against
-    Terzaghi's i_c = (G_s − 1)(1 − n) with the porosity of the whole bed; tolerance 5 % (issue 46's
+    Terzaghi's i_c = (G_s − 1)(1 − n) with the porosity of the whole bed; tolerance 5 % (the
     target).  Measured on the CPU (quick, seed 2): −0.2 % (docs/accuracy.md).
     """
     ov = fluidization_overrides(quick)

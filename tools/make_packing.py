@@ -1,8 +1,9 @@
 """Make a scene's packing (as `lbmdem run` would: deposited on the CPU) and save it as an .npz.
 
-usage: python scripts/make_packing.py SCENE OUT.npz
-Used for the GPU session's Table 3 runs (gpu_inputs/packing_n039.npz, packing_n046.npz), which
-then rerun the 8 cells/d CPU runs' grains at finer lattices.
+usage: python tools/make_packing.py SCENE OUT.npz
+The GPU benchmarks read such files (benchmarks/README.md: gpu_inputs/default_packing.npz, and
+gpu_inputs/packing_n039.npz, packing_n046.npz for Table 3), so a finer lattice reruns the CPU runs' grains
+without a packing run on the GPU.
 """
 import sys
 import time

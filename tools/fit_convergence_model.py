@@ -1,8 +1,8 @@
-"""Fit k(N) = k_inf + a N^-p per boundary model to resolution studies (scripts/converge_study.py's JSON
+"""Fit k(N) = k_inf + a N^-p per boundary model to resolution studies (tools/converge_study.py's JSON
 lines) and write warp_lbmdem/data/convergence_default_bed.json, which single-level runs use for their
 discretisation estimate (warp_lbmdem.convergence.discretisation_estimate_for).
 
-usage: python scripts/fit_convergence_model.py OUT.json [--k-inf-from BOUNDARY | --limit K LO HI BASIS]
+usage: python tools/fit_convergence_model.py OUT.json [--k-inf-from BOUNDARY | --limit K LO HI BASIS]
        [--spread SEEDS.jsonl ...] STUDY.jsonl [...]
 
 k_inf is the Richardson extrapolation of the three finest levels (observed order; the expected order 2
@@ -143,8 +143,8 @@ def main(argv):
         if b in models:
             models[b]["packing_spread"] = sp
     doc = {"about": "the default bed (scenes/default.toml's packing) at several resolutions, k(N) = k_inf + a N^-p "
-                    "per fluid.solid_boundary[:interpolation]; written by scripts/fit_convergence_model.py from "
-                    "scripts/converge_study.py runs (docs/accuracy.md)", "models": models}
+                    "per fluid.solid_boundary[:interpolation]; written by tools/fit_convergence_model.py from "
+                    "tools/converge_study.py runs (docs/accuracy.md)", "models": models}
     if limit is not None:
         doc["limit"] = limit
     with open(out, "w") as fh:

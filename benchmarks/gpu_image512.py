@@ -1,9 +1,9 @@
-"""Issue 45's GPU size record: a 512³ image sample (scripts/large_image.py: overlapping spheres of 16 voxels,
+"""The GPU size record: a 512³ image sample (tools/large_image.py's sample: overlapping spheres of 16 voxels,
 periodic, porosity ~0.40) on one GPU, through the Python API (no USD or PNG needed): set-up time, the
 device memory actually held (peak of nvidia-smi's memory.used, sampled every 0.2 s), the fluid step's
 time and a run to steady state within a wall budget; one JSON line to stdout.
 
-usage: python scripts/gpu_image512.py [N] [--device cuda:0] [--budget-s S] [--tol T]
+usage: python benchmarks/gpu_image512.py [N] [--device cuda:0] [--budget-s S] [--tol T]
 """
 import argparse
 import json
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from isotropic_tensor import periodic_spheres  # noqa: E402

@@ -1,6 +1,6 @@
 """Populations of a lattice split over MPI ranks against one rank, bit for bit (run under mpiexec).
 
-usage: mpiexec -n N python scripts/mpi_identity.py CASE [PRECISION] [STORAGE] [THREADS] [DEVICE]
+usage: mpiexec -n N python tools/mpi_identity.py CASE [PRECISION] [STORAGE] [THREADS] [DEVICE]
 CASE: duct (walls, body force) | bed (pressure faces, spheres, linear links) | bedcli (CLI links) |
 ring (periodic z, spheres, body force).  Every rank prints whether its owned layers equal the one-rank run's.
 """

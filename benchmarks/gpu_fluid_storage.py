@@ -1,7 +1,7 @@
-"""The frozen bed's fluid steps with fluid.storage = "lattice" and "fluid" on one device (entry 23):
+"""The frozen bed's fluid steps with fluid.storage = "lattice" and "fluid" on one device:
 the fluid cells' populations and the macroscopic fields after the same steps (replayed from CUDA
 graphs where the device has them), compared bit for bit.  One JSON line on stdout.
-usage: python scripts/gpu_fluid_storage.py [device] [cells_per_diameter] [steps] [precisions, e.g. fp32,fp16]"""
+usage: python benchmarks/gpu_fluid_storage.py [device] [cells_per_diameter] [steps] [precisions, e.g. fp32,fp16]"""
 import json, os, sys
 import numpy as np
 import warp as wp

@@ -1,5 +1,5 @@
 """Registers, spills and SASS instruction count of the fluid kernel's configurations, on a
-machine without a GPU (docs/performance.md entry 14).
+machine without a GPU (docs/performance.md and docs/kernel_operators.md quote them).
 
 Warp compiles each StepConfig to sm_90 PTX (``wp.compile_aot_module``, NVRTC); ``ptxas`` (CUDA
 toolkit, on PATH) assembles it and reports registers and spills; the instruction count is the
@@ -8,7 +8,7 @@ branch of the kernel counted once.  NVRTC may emit a newer PTX ISA version than 
 ptxas reads; the header is lowered to ``--ptx-version`` (default 9.0), which this kernel's PTX
 does not depend on.
 
-    python scripts/kernel_sass.py [variant ...]      # variants: see VARIANTS below
+    python tools/kernel_sass.py [variant ...]      # variants: see VARIANTS below
 """
 import argparse
 import os

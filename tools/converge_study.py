@@ -1,12 +1,12 @@
 """One packing at several resolutions and boundary models: k per level, as JSON lines (the data behind
 docs/accuracy.md's resolution studies and warp_lbmdem/data/convergence_default_bed.json).
 
-usage: python scripts/converge_study.py SCENE PACKING.npz BOUNDARIES CELLS [--tol T] [--device D]
+usage: python tools/converge_study.py SCENE PACKING.npz BOUNDARIES CELLS [--tol T] [--device D]
        [--out FILE] [--max-steps N] [--budget-s S] [--set KEY=VALUE ...]
 
 BOUNDARIES: comma list of fluid.solid_boundary values, "interpolated" optionally with ":RULE"
 (interpolated:cli, interpolated:linear, psm, bounce_back).  CELLS: comma list of cells per d50.
-PACKING.npz: a packing file (scripts/make_packing.py); when it does not exist, the scene's packing is
+PACKING.npz: a packing file (tools/make_packing.py); when it does not exist, the scene's packing is
 made (on the CPU, as every generated bed) and saved there first.  Runs stop early when --budget-s is spent (each line is
 written as soon as its run ends).
 """

@@ -3,7 +3,7 @@
 A few overlapping spheres in a 32 x 32 x 40 voxel box (z, y, x order), smoothed random noise added to
 the distance field, thresholded: 1 = solid, 0 = pore. Deterministic (seeded); about 41 kB.
 
-    python scripts/make_image_sample.py [out.npy]
+    python tools/make_image_sample.py [out.npy]
 """
 
 import sys

@@ -1,12 +1,12 @@
-"""The permeability tensor of statistically isotropic images (issue 45's check: diagonal within its
-sampling scatter): overlapping spheres of D voxels at uniform random centres in a cube of L voxels,
+"""The permeability tensor of statistically isotropic images (the check that the
+diagonal is equal within its sampling scatter and the off-diagonals vanish): overlapping spheres of D voxels at uniform random centres in a cube of L voxels,
 periodic on every axis, run with image.tensor (flow along x, y and z) driven by a body force on the
 periodic sample (flow.driver = "body_force", the default here) or by pressure faces with buffer layers
 and periodic sides (DRIVER=pressure in the environment). Prints, per seed, the diagonal, the largest off-diagonal |K_ab| / mean(K_aa),
 the symmetry error, and over all seeds the scatter of the diagonal entries (std / mean), which is
 the sampling scatter the off-diagonals are compared with (docs/reference.md quotes the result).
 
-usage: python scripts/isotropic_tensor.py [L] [D] [POROSITY] [SEED ...]     (default 40 10 0.45 0 1 2)
+usage: python tools/isotropic_tensor.py [L] [D] [POROSITY] [SEED ...]     (default 40 10 0.45 0 1 2)
 """
 import math
 import os

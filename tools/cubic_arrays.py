@@ -2,8 +2,8 @@
 "Body- and face-centred arrays"): the scene sphere_array_sc with particles.arrangement, at a solid
 fraction and resolution, K per sphere against 1/(1 − α φ^(1/3) + φ) (warp_lbmdem.references.dilute_array_drag).
 
-usage: python scripts/cubic_arrays.py ARRANGEMENT[,…] PHI CELLS[,…] [BOUNDARY] [key=value …] [--device D]
-e.g.   python scripts/cubic_arrays.py sc,bcc,fcc 0.027 8,12 interpolated
+usage: python tools/cubic_arrays.py ARRANGEMENT[,…] PHI CELLS[,…] [BOUNDARY] [key=value …] [--device D]
+e.g.   python tools/cubic_arrays.py sc,bcc,fcc 0.027 8,12 interpolated
 """
 import argparse
 import time

@@ -1,5 +1,5 @@
 """DRAM sectors the frozen bed's step touches, counted on the CPU from the real lattice (docs/
-performance.md entry 18): every population of a fluid cell is read once and written once per step;
+performance.md, "Bytes per cell of a bed"): every population of a fluid cell is read once and written once per step;
 the memory system moves whole 32-byte sectors, so a run of fluid cells along x that does not fill
 its sectors drags the solid cells' bytes beside it along.  Counts, per step and storage precision:
   useful  19 × fluid cells × bytes per population, read and written;
@@ -8,10 +8,10 @@ its sectors drags the solid cells' bytes beside it along.  Counts, per step and 
   per warp: the sectors each warp's 19 loads and 19 stores touch, summed (no reuse between warps),
   for the launch over the fluid-cell list (32 consecutive fluid cells a warp) and over the lattice
   (32 consecutive cells a warp, the solid ones idle);
-  compacted storage (a candidate for issue 4, not implemented): only the fluid cells' populations
+  compacted storage (the layout fluid.storage = "fluid" implements with its own column lookup): only the fluid cells' populations
   stored, in lattice order (a fluid cell's column is its rank among the fluid cells), one thread
   per fluid cell.
-usage: python scripts/frozen_sectors.py [cells_per_diameter]"""
+usage: python tools/frozen_sectors.py [cells_per_diameter]"""
 import os, sys, time
 import numpy as np
 import warp as wp
@@ -45,7 +45,7 @@ for q in range(Q):
     bounce = inside & solid[src]
     # the pulled address: the neighbour's population q, or this cell's opposite one (bounce)
     pull.append((np.where(bounce, OPP[q], q), np.where(bounce | ~inside, fluid, src)))
-    # bounce slots (entry 19): always the neighbour's population q (a solid neighbour's slot holds
+    # bounce slots (the solver's bounce_slots option): always the neighbour's population q (a solid neighbour's slot holds
     # the bounce-back), and population opp(q) also stored into the solid node it heads into
     slots.append((np.full(len(fluid), q), np.where(inside, src, fluid)))
     bounce_store.append((bounce, np.full(len(fluid), OPP[q]), src))  # (cells storing, row, column)

@@ -2,7 +2,7 @@
 the default scene's frozen bed timed alone (CUDA events, warm-up, no graph) in variants that each
 take one feature away — the partially saturated cells, the pressure faces, the fluid-cell list, the
 solids themselves — against the empty box of the same lattice.  One JSON row per variant on stdout
-and in $OUT/frozen_probe.json.  usage: python scripts/gpu_frozen_probe.py [cells_per_diameter] [device]"""
+and in $OUT/frozen_probe.json.  usage: python benchmarks/gpu_frozen_probe.py [cells_per_diameter] [device]"""
 import dataclasses, json, os, sys, time
 import numpy as np
 import warp as wp
@@ -17,14 +17,15 @@ from warp_lbmdem.simulation import Simulation
 cpd = int(sys.argv[1]) if len(sys.argv) > 1 else 36
 dev = wp.get_device(sys.argv[2] if len(sys.argv) > 2 else None)
 pk = "gpu_inputs/default_packing.npz"
-scene = load_scene("default", overrides=[f"domain.cells_per_diameter={cpd}", "fluid.kinematic_viscosity_m2_s=5e-5"])
+scene = load_scene("default", overrides=[f"domain.cells_per_diameter={cpd}", "fluid.kinematic_viscosity_m2_s=5e-5",
+                                         "fluid.solid_boundary=psm"])
 sim = Simulation(scene, device=dev, packing=Packing.load(pk) if os.path.exists(pk) else None)
 solver, model = sim.fluid_solver, sim.fluid_model
 a, b = sim.fluid_state, sim._spare
 psm = sim.psm.arrays
 cells = model.cell_count
 n_fluid = int(cells - model.solid.sum())
-# "base": bounce-back stored in the solid nodes' slots (entry 19, an option since entry 21); "pull":
+# "base": bounce-back stored in the solid nodes' slots (the solver's bounce_slots option); "pull":
 # the solver's default kernel (the pull reads the cell's own opposite population where the link
 # mask says solid).  The slots of state a are primed once, as the first slotted step would.
 solver.prime_bounce_slots(a)

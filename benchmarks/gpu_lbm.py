@@ -1,4 +1,7 @@
-"""GPU session, part 1: fluid solver correctness on CUDA and the bench figures (one call)."""
+"""The fluid solver on cuda:0: Poiseuille, duct and sphere-array checks against their analytic values, then
+`bench_lbm` at each size given (default 256³) for fp32 TRT/BGK, fp16 and fp64; JSON in $OUT/gpu_lbm.json.
+
+usage: python benchmarks/gpu_lbm.py [SIZE ...]"""
 import json, os, sys, time
 import numpy as np
 import warp as wp
@@ -7,7 +10,7 @@ from warp_lbmdem.validation import flows
 from warp_lbmdem.bench import bench_lbm, copy_bandwidth
 
 out = os.environ.get("OUT", ".")
-res = {"device": wp.get_device("cuda:0").name}  # the driver: nvidia-smi in gpu_session.sh info
+res = {"device": wp.get_device("cuda:0").name}  # the driver: nvidia-smi in benchmarks/run.sh info
 t = time.time()
 checks = {}
 checks["poiseuille_trt_fp32"] = flows.poiseuille_plane(height=16, device="cuda:0")["l2"]

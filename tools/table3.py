@@ -1,6 +1,6 @@
 """Print the README's Table 3 comparison from two run folders' results.json.
 
-usage: python scripts/table3.py RUN_FOLDER...
+usage: python tools/table3.py RUN_FOLDER...
 (runs of permeability_n039 / permeability_n046 at any resolutions: one row per run, and the ratio
 k(0.46)/k(0.39) at each resolution that has both)
 """

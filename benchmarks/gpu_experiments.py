@@ -25,7 +25,7 @@ lbm.FluidModel.step_config = orig
 pk = "gpu_inputs/default_packing.npz"
 lbm.FluidSolver.compact_default = True
 row = bench_coupled(cells_per_diameter=36, device="cuda:0", packing=pk if os.path.exists(pk) else None,
-                    bed="frozen")[0]
+                    bed="frozen", solid_boundary="psm")[0]
 row["compact"] = True
 rows.append(row)
 print(json.dumps({k: row.get(k) for k in ("benchmark", "compact", "seconds_per_step", "fluid_fraction_of_empty_box",

@@ -5,9 +5,9 @@ SETTLING_OILS) at a chosen resolution and τ, run towards the floor; prints the 
 against the experiment's u_max and, where a digitised history is at hand (all four), the comparison with
 it, as docs/accuracy.md quotes them.
 
-usage: python scripts/ten_cate.py CELLS_PER_DIAMETER TAU [key=value ...] [--experiment E1|E2|E3|E4] [--device D]
-e.g.   python scripts/ten_cate.py 9 0.53 fluid.psm_weighting=epsilon
-       python scripts/ten_cate.py 9 1.0 --experiment E1
+usage: python tools/ten_cate.py CELLS_PER_DIAMETER TAU [key=value ...] [--experiment E1|E2|E3|E4] [--device D]
+e.g.   python tools/ten_cate.py 9 0.53 fluid.psm_weighting=epsilon
+       python tools/ten_cate.py 9 1.0 --experiment E1
 """
 import argparse
 import time
