@@ -60,19 +60,6 @@ def fit(levels, ks, k_inf=None):
     A = np.stack([n**-2.0, n**-x], 1) if two else (n**-x)[:, None]
     out["residual_rms_relative"] = float(np.sqrt(np.mean((A @ coef - e) ** 2)))
     return out
-    # the error changes sign between the levels: a second-order leading term and one higher-order term of
-    # the other sign, k − k_inf = a N^-2 + b N^-q, (a, b) by least squares relative to k for each q
-    best = None
-    for q in np.arange(2.05, 8.0, 0.01):
-        A = np.stack([n**-2.0, n**-q], 1) / k[:, None]
-        coef, *_ = np.linalg.lstsq(A, d / k, rcond=None)
-        r = float(np.sum((A @ coef - d / k) ** 2))
-        if best is None or r < best[0]:
-            best = (r, q, coef)
-    _, q, (a, b) = best
-    out.update(a=float(a), p=2.0, b=float(b), q=float(q),
-               residual_rms_relative=float(np.sqrt(best[0] / len(n))))
-    return out
 
 
 #: the level each packing's own grid limit is read at in a study of several packings (--spread): the
