@@ -17,7 +17,7 @@ mkdir -p "$OUT" gpu_inputs
 D=${DEVICE:-cuda:0}
 L="python3 -m warp_lbmdem.cli"
 PK=""; [ -f gpu_inputs/default_packing.npz ] && PK="--packing gpu_inputs/default_packing.npz"
-STAGES="info lbm graphs dem coupled frozen fluidization moving_off moving_grain moving_lists perf core storage
+STAGES="info lbm tests default graphs dem coupled frozen fluidization moving_off moving_grain moving_lists perf core storage
 probe experiments frozen_old all validate quick table3 converge converge_table3 image512 e4 tencate staircase
 arrays mpi mpi_bench"
 
@@ -69,6 +69,16 @@ for stage in "$@"; do
     graphs) # the CUDA-graph tests and the split moving-grain step's bit identity, on the device
             t ${GRAPHS_S:-200} env LBMDEM_TEST_DEVICE=$D python3 -m pytest -q -p no:cacheprovider \
               ${GRAPHS_TESTS:-tests/test_graphs.py tests/test_moving_split.py} 2>&1 | tee "$OUT/graphs.log" ;;
+    tests) # every device-generic test module on the device, TEST_WORKERS processes sharing it (pytest-xdist),
+           # the slowest 30 named; $OUT/tests.log
+           t ${TESTS_S:-540} python3 -m pytest -q --device $D -m "not slow" -p no:cacheprovider -n ${TEST_WORKERS:-8} \
+             --durations=30 -rf --tb=short ${TESTS:-tests/test_lbm.py tests/test_solid_links.py tests/test_sphere_arrays.py \
+             tests/test_coupling.py tests/test_moving_split.py tests/test_graphs.py tests/test_dem.py tests/test_extremes.py \
+             tests/test_image.py tests/test_distributed.py} > "$OUT/tests.log" 2>&1; tail -60 "$OUT/tests.log" ;;
+    default) # the default scene end to end on the device (its [cuda] plan; needs usd-core), timed; $OUT/default_run.txt
+             rm -rf "$OUT/default_run"; t ${DEFAULT_S:-300} $L run --device $D --out "$OUT/default_run" \
+               > "$OUT/default_run.txt" 2>&1; tail -4 "$OUT/default_run.txt"
+             cp "$OUT/default_run/results.json" "$OUT/default_results.json" 2>/dev/null; rm -rf "$OUT/default_run" ;;
     dem) for n in ${DEM_N:-100000 1000000}; do
            t ${DEM_S:-90} $L bench dem --particles $n --device $D --json >> "$OUT/dem.json" 2>> "$OUT/dem.err"; done
          table "$OUT/dem.json" ;;
@@ -76,7 +86,7 @@ for stage in "$@"; do
                > "$OUT/coupled.json" 2> "$OUT/coupled.err"; table "$OUT/coupled.json" ;;
     frozen) t ${FROZEN_S:-150} $L bench coupled --bed frozen --cells-per-diameter ${FROZEN_CPD:-36} --device $D \
               --json $PK > "$OUT/frozen.json" 2> "$OUT/frozen.err"; table "$OUT/frozen.json" ;;
-    fluidization) t ${FLUID_S:-150} $L bench fluidization --device $D --json > "$OUT/fluidization.json" \
+    fluidization) t ${FLUID_S:-150} $L bench fluidization --device $D --json ${FLUID_SWEEP:+--launch-sweep $FLUID_SWEEP} > "$OUT/fluidization.json" \
                     2> "$OUT/fluidization.err"; table "$OUT/fluidization.json" ;;
     moving_off|moving_grain|moving_lists)
       # the moving-grain bench at 36 cells/d and the fluidisation with the fluid step fused (off), one grain
