@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from warp_lbmdem.errors import LbmDemError, SceneError
-from warp_lbmdem.output import (INCOMPLETE_MARKER, checkpoints_newest_first, latest_checkpoint, load_checkpoint,
-                                load_latest_intact_checkpoint, save_checkpoint)
+from warp_lbmdem.checkpoints import (checkpoints_newest_first, latest_checkpoint, load_checkpoint,
+                                     load_latest_intact_checkpoint, save_checkpoint)
+from warp_lbmdem.run_folder import INCOMPLETE_MARKER
 from warp_lbmdem.packing import Packing
 from warp_lbmdem.run import RESUME_MAY_CHANGE, run_scene
 from warp_lbmdem.scene import load_scene

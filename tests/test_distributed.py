@@ -548,7 +548,7 @@ def test_cli_two_ranks_resume_of_a_one_rank_checkpoint_exits_2(tmp_path, packing
     """A checkpoint holds the lattice of the rank count that wrote it: a one-rank run's, resumed on two ranks, is
     refused (exit 2) naming both counts, and the folder is left for a one-rank resume."""
     from warp_lbmdem.cli import main
-    from warp_lbmdem.output import INCOMPLETE_MARKER
+    from warp_lbmdem.run_folder import INCOMPLETE_MARKER
 
     sets = [a for s in CLI_SETS + ["particles.source=file", f"particles.file={packing_file}",
                                    "run.checkpoint_interval=100"] for a in ("--set", s)]
@@ -578,7 +578,8 @@ def test_cli_two_ranks_checkpoint_and_resume(tmp_path, packing_file):
     stopped at step 100 and resumed on two ranks reaches the uninterrupted run's k exactly; a one-rank resume of it
     is refused (exit 2) naming the count to use."""
     from warp_lbmdem.cli import main
-    from warp_lbmdem.output import INCOMPLETE_MARKER, load_checkpoint
+    from warp_lbmdem.checkpoints import load_checkpoint
+    from warp_lbmdem.run_folder import INCOMPLETE_MARKER
 
     def sets(steps):
         extra = ["particles.source=file", f"particles.file={packing_file}", "run.checkpoint_interval=100",

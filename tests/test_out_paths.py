@@ -87,9 +87,9 @@ def test_out_in_a_read_only_folder(tmp_path, capsys):
 def test_folder_failing_mid_run_ends_with_a_message(tmp_path, capsys, monkeypatch):
     """A write failing after the first checkpoint (as a folder turned read-only or a full disk): exit 1 with
     the file named and no traceback; the checkpoint written before is intact and the run resumes."""
-    from warp_lbmdem import output
+    from warp_lbmdem import checkpoints
 
-    real = output.atomic_save_npz
+    real = checkpoints.atomic_save_npz
     calls = []
 
     def failing(path, *a, **kw):
@@ -98,13 +98,13 @@ def test_folder_failing_mid_run_ends_with_a_message(tmp_path, capsys, monkeypatc
             raise PermissionError(13, "Permission denied", str(path))
         return real(path, *a, **kw)
 
-    monkeypatch.setattr(output, "atomic_save_npz", failing)
+    monkeypatch.setattr(checkpoints, "atomic_save_npz", failing)
     out = tmp_path / "run"
     assert _run(out) == 1
     err = capsys.readouterr().err
     assert "Permission denied" in err and "--resume" in err and "Traceback" not in err
     ck = sorted((out / "checkpoints").glob("step_*.npz"))
     assert [p.name for p in ck] == ["step_000000100.npz"]
-    monkeypatch.setattr(output, "atomic_save_npz", real)
+    monkeypatch.setattr(checkpoints, "atomic_save_npz", real)
     assert _run(out, "--resume") == 0
     assert (out / "results.json").exists()

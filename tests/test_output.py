@@ -6,24 +6,13 @@ import os
 import numpy as np
 import pytest
 
-from warp_lbmdem import output
+from warp_lbmdem import atomic
 from warp_lbmdem.errors import LbmDemError, SceneError
-from warp_lbmdem.output import (
-    INCOMPLETE_MARKER,
-    RunFolder,
-    UsdSceneWriter,
-    atomic_save_npz,
-    atomic_write_bytes,
-    atomic_write_json,
-    latest_checkpoint,
-    load_checkpoint,
-    plot_convergence,
-    plot_fluidization,
-    plot_heatmap,
-    plot_pareto,
-    plot_velocity_slice,
-    save_checkpoint,
-)
+from warp_lbmdem.atomic import atomic_save_npz, atomic_write_bytes, atomic_write_json
+from warp_lbmdem.checkpoints import latest_checkpoint, load_checkpoint, save_checkpoint
+from warp_lbmdem.plots import plot_convergence, plot_fluidization, plot_heatmap, plot_pareto, plot_velocity_slice
+from warp_lbmdem.run_folder import INCOMPLETE_MARKER, RunFolder
+from warp_lbmdem.usd import UsdSceneWriter
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -61,7 +50,7 @@ def test_failure_mid_write_keeps_old_file(tmp_path, monkeypatch):
     def boom(src, dst):
         raise OSError("disk gone")
 
-    monkeypatch.setattr(output.os, "replace", boom)
+    monkeypatch.setattr(atomic.os, "replace", boom)
     with pytest.raises(OSError, match="disk gone"):
         atomic_write_json(target, {"k": 2.0})
     with pytest.raises(OSError):
@@ -272,7 +261,7 @@ def test_usd_save_failure_keeps_old_file(tmp_path, monkeypatch):
     w.save()
     old = path.read_bytes()
     w.add_grains_frame(1, np.ones((1, 3)), np.ones(1) * 1e-3)
-    monkeypatch.setattr(output.os, "replace", lambda a, b: (_ for _ in ()).throw(OSError("full")))
+    monkeypatch.setattr(atomic.os, "replace", lambda a, b: (_ for _ in ()).throw(OSError("full")))
     with pytest.raises(OSError):
         w.save()
     monkeypatch.undo()

@@ -6,7 +6,8 @@ import math
 import pytest
 
 from warp_lbmdem.errors import SceneError
-from warp_lbmdem.output import INCOMPLETE_MARKER, RunFolder, latest_checkpoint
+from warp_lbmdem.checkpoints import latest_checkpoint
+from warp_lbmdem.run_folder import INCOMPLETE_MARKER, RunFolder
 from warp_lbmdem.run import run_scene
 from warp_lbmdem.scene import load_scene
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from warp_lbmdem.cli import main
-from warp_lbmdem.output import load_checkpoint
+from warp_lbmdem.checkpoints import load_checkpoint
 from warp_lbmdem.packing import Packing
 from warp_lbmdem.run import run_scene
 from warp_lbmdem.scene import load_scene
@@ -292,7 +292,7 @@ def test_a_resumed_sample_set_keeps_only_samples_that_ran_what_it_asks(default_s
     single level's k with extrapolated ones."""
     import shutil
 
-    from warp_lbmdem.output import INCOMPLETE_MARKER
+    from warp_lbmdem.run_folder import INCOMPLETE_MARKER
 
     def interrupted(name):
         out = tmp_path / name

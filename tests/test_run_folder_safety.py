@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from warp_lbmdem.cli import main
-from warp_lbmdem.output import INCOMPLETE_MARKER, LOCK_NAME, PROLONG_FIELDS, RunFolder, foreign_entries
+from warp_lbmdem.run_folder import INCOMPLETE_MARKER, LOCK_NAME, PROLONG_FIELDS, RunFolder, foreign_entries
 
 ROOT = Path(__file__).resolve().parents[1]
 DUCT = ["run.output_frames=0", "run.check_interval=100", "run.max_steps=200", "run.min_steps=200"]
@@ -274,7 +274,7 @@ def test_ladder_interrupted_between_levels_resumes_to_the_same_k(finished_ladder
 def test_single_run_interrupt_says_what_resume_does(tmp_path, capsys, monkeypatch):
     """Without checkpoints (run.checkpoint_interval = 0) the message says the resume starts from step 0,
     and it does; with one, it names the step the resume continues from."""
-    from warp_lbmdem.output import RunFolder as RF
+    from warp_lbmdem.run_folder import RunFolder as RF
 
     out = tmp_path / "run"
     real = _interrupt_level(monkeypatch, 16)  # the duct's cells per diameter
@@ -355,7 +355,7 @@ def test_sigterm_ends_with_a_message_and_exit_1(tmp_path):
 # ----------------------------------------------------------------------------- 3: one run per folder
 
 
-HOLD = ("import sys, time\nfrom warp_lbmdem.output import RunFolder\n"
+HOLD = ("import sys, time\nfrom warp_lbmdem.run_folder import RunFolder\n"
         "f = RunFolder(sys.argv[1], resume=True, lock=True)\n"
         "print('held', flush=True)\ntime.sleep(120)\n")
 

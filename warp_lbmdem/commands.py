@@ -19,7 +19,7 @@ def _run(args, comm):
     from .distributed import rank_out_dir, remove_scratch
     from .errors import SceneError
     from .files import check_out_path, safe_run_name
-    from .output import output_folder
+    from .run_folder import output_folder
     from .scene import load_scene, parse_set
 
     overrides = parse_set(args.set or [])

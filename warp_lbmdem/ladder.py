@@ -32,7 +32,9 @@ import numpy as np
 from .convergence import convergence_study
 from .errors import SceneError
 from .distributed import is_lead, lead_value
-from .output import PROLONG_FIELDS, RunFolder, atomic_save_npz, latest_checkpoint
+from .atomic import atomic_save_npz
+from .checkpoints import latest_checkpoint
+from .run_folder import PROLONG_FIELDS, RunFolder
 from .units import G
 
 __all__ = ["run_ladder", "EXPECTED_ORDER"]
@@ -176,7 +178,7 @@ def run_ladder(scene, out_dir, device=None, resume=False, overwrite=False, progr
     Every level's memory plan is checked before the first level runs, and the run folder is first
     written (an earlier run removed, with ``overwrite``) only once the first level to run has built
     its lattice: a refused input leaves an earlier run as it was.  Each level but the finest keeps
-    its flow (:data:`~warp_lbmdem.output.PROLONG_FIELDS`) until the next level has finished, so a
+    its flow (:data:`~warp_lbmdem.run_folder.PROLONG_FIELDS`) until the next level has finished, so a
     resume starts a level that had written no checkpoint from the coarser level's flow, as the
     uninterrupted ladder did.  ``on_start`` and ``lock`` as :func:`warp_lbmdem.run.run_scene`'s."""
     from .packing import Packing
@@ -283,7 +285,7 @@ def run_ladder(scene, out_dir, device=None, resume=False, overwrite=False, progr
         payload["k_uncertainty"] = summary["uncertainty"]
         payload["scene_resolved"] = _scene_dict(scene)
         payload["levels_folder"] = "levels"
-        from .output import plot_resolution_ladder
+        from .plots import plot_resolution_ladder
         from .scene import scene_to_toml
 
         folder.write_text("scene.toml", scene_to_toml(scene))

@@ -18,8 +18,11 @@ import warp as wp
 from .dem import ContactState, ParticleState
 from .errors import LbmDemError, SceneError
 from .kernels.lattice import Q
-from .output import (RunFolder, UsdSceneWriter, load_checkpoint, plot_convergence, plot_velocity_slice,
-                     save_checkpoint, to_jsonable)
+from .atomic import to_jsonable
+from .checkpoints import load_checkpoint, save_checkpoint
+from .plots import plot_convergence, plot_velocity_slice
+from .run_folder import RunFolder
+from .usd import UsdSceneWriter
 from .scene import load_scene, scene_to_dict, scene_to_toml
 from .simulation import Simulation
 
@@ -398,7 +401,7 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
         one, which is logged, and set aside as ``<name>.corrupt`` once the run has resumed; when
         none can be read the resume is refused (SceneError naming the files; ``--overwrite``
         starts again).
-    overwrite : the earlier run's files (:data:`~warp_lbmdem.output.OVERWRITE_REMOVES`: its checkpoints,
+    overwrite : the earlier run's files (:data:`~warp_lbmdem.run_folder.OVERWRITE_REMOVES`: its checkpoints,
         result, packing, pictures and sub-runs) are removed once the scene, packing, image and memory plan
         have passed, so a refused input leaves the earlier run as it was; a folder that holds other files
         is refused (SceneError) and nothing is removed.
@@ -593,7 +596,7 @@ def run_scene(scene, out_dir, device=None, resume=False, overwrite=False, progre
                                 xlabel="x", ylabel="z")
             fl = results.extra.get("fluidization")
             if fl:
-                from .output import plot_fluidization
+                from .plots import plot_fluidization
 
                 st = fl["steps"]
                 plot_fluidization(folder.file("fluidization.png"), [r["gradient_measured"] for r in st],

@@ -17,7 +17,7 @@ The settling size is the smallest size from which the mean k of every larger siz
 ``tolerance`` of the largest size's k (the largest size itself does not count as settling: null if
 only it qualifies, or if the largest size has no k).
 
-numpy + the simulation; the figure through :func:`warp_lbmdem.output.plot_rev`.
+numpy + the simulation; the figure through :func:`warp_lbmdem.plots.plot_rev`.
 """
 
 from __future__ import annotations
@@ -258,7 +258,8 @@ def summary_line(result):
 
 def write_rev(result, out):
     """rev.json and rev.png in the folder ``out``; returns their paths."""
-    from ..output import atomic_write_json, plot_rev
+    from ..atomic import atomic_write_json
+    from ..plots import plot_rev
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -274,7 +275,7 @@ def write_rev(result, out):
 
 # ---------------------------------------------------------------------------- command line
 def _cmd_rev(args):
-    from ..output import output_folder
+    from ..run_folder import output_folder
     from ..scene import parse_set
 
     from ..options import in_range, out_folder

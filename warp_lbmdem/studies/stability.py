@@ -198,7 +198,8 @@ def write_stability(result, out):
     """stability.csv, stability.png (heat map: rows collision × Ma, columns τ), stability.json."""
     from pathlib import Path
 
-    from ..output import atomic_write_json, atomic_write_text, plot_heatmap
+    from ..atomic import atomic_write_json, atomic_write_text
+    from ..plots import plot_heatmap
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -265,7 +266,7 @@ def format_table(result, collision):
 # ---------------------------------------------------------------------------- command line
 def _cmd_stability(args):
     from ..options import in_range, number_list, out_folder
-    from ..output import output_folder
+    from ..run_folder import output_folder
 
     # every option checked before the reference case runs (the ranges of the scene keys they stand for)
     taus = number_list("--taus", args.taus, gt=0.5, le=20)  # fluid.tau

@@ -344,7 +344,8 @@ _BASE_COLUMNS = ["k_m_s", "K_drag", "dem_substeps", "reference_k_m_s", "error_re
 
 def write_tradeoff(result, out):
     """Write tradeoff.csv, tradeoff.png and tradeoff.json in the folder ``out``; returns the paths."""
-    from ..output import atomic_write_json, atomic_write_text, plot_pareto
+    from ..atomic import atomic_write_json, atomic_write_text
+    from ..plots import plot_pareto
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -390,7 +391,7 @@ def format_table(result):
 
 # ---------------------------------------------------------------------------- command line
 def _cmd_tradeoff(args):
-    from ..output import output_folder
+    from ..run_folder import output_folder
     from ..scene import parse_set
 
     from ..options import out_folder

@@ -698,7 +698,7 @@ def cmd_validate(args):
     if args.json:
         from pathlib import Path
 
-        from ..output import atomic_write_text
+        from ..atomic import atomic_write_text
 
         doc = {"command": "lbmdem validate", "quick": bool(args.quick), "precision": args.precision,
                "device": str(dev.alias), "device_name": dev.name, "warp_version": wp.__version__,
