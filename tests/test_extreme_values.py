@@ -53,7 +53,7 @@ def test_extreme_fluid_values_exit_2_naming_the_key(capsys, key, value, factor):
 
 
 def test_extreme_viscosity_refused_before_anything_is_built(monkeypatch):
-    import warp_lbmdem.packing as p
+    import warp_lbmdem.deposition as p
     import warp_lbmdem.simulation as s
 
     monkeypatch.setattr(p, "pack", lambda *a, **k: pytest.fail("packed"))

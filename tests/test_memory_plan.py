@@ -15,7 +15,8 @@ import warp as wp
 from warp_lbmdem.cli import main
 from warp_lbmdem.errors import SceneError
 from warp_lbmdem.memory_plan import INDEX_LIMIT, _generated_box, plan_memory
-from warp_lbmdem.packing import PackingFileWarning, SizeDistribution
+from warp_lbmdem.deposition import SizeDistribution
+from warp_lbmdem.packing import PackingFileWarning
 from warp_lbmdem.scene import load_scene
 
 A = 1e-3  # lattice pitch of the test bed (m)
@@ -149,7 +150,7 @@ def test_run_log_prints_the_plan(tmp_path):
 @pytest.fixture
 def no_build(monkeypatch):
     """Fail the test if a Simulation gets as far as packing grains or allocating a lattice."""
-    import warp_lbmdem.packing as p
+    import warp_lbmdem.deposition as p
     import warp_lbmdem.simulation as s
 
     def boom(*a, **k):

@@ -7,7 +7,8 @@ import pytest
 
 from warp_lbmdem.validation.cases_dem import packing_to_porosity
 from warp_lbmdem.errors import SceneError
-from warp_lbmdem.packing import Packing, SizeDistribution, measure_porosity, pack
+from warp_lbmdem.deposition import SizeDistribution, pack
+from warp_lbmdem.packing import Packing, measure_porosity
 
 # quick runs: fewer grains, softer grains (the step grows as 1/sqrt(E)), looser tolerance
 QUICK = dict(n_particles=300, stiffness_scale=0.002, floor_margin=1.5, top_margin=1.5, device="cpu")
@@ -127,9 +128,9 @@ def test_unpackable_count_is_refused_before_any_dem_step(monkeypatch):
     """Issue 41 item 12: a bed too shallow for its measurement region is refused up front (it had run
     ~70 s of DEM first), naming particles.count and the count it needs; the estimate matches a
     deposited bed (200 grains: 1.27 d_max estimated, 1.3 d_max deposited)."""
-    from warp_lbmdem import packing
+    from warp_lbmdem import deposition
     from warp_lbmdem.errors import SceneError
-    from warp_lbmdem.packing import SizeDistribution, bed_depth_estimate, min_packable_count
+    from warp_lbmdem.deposition import SizeDistribution, bed_depth_estimate, min_packable_count
     from warp_lbmdem.scene import load_scene
     from warp_lbmdem.simulation import scene_packing
 
@@ -138,7 +139,7 @@ def test_unpackable_count_is_refused_before_any_dem_step(monkeypatch):
     assert bed_depth_estimate(200, d, 0.4, **shape)[2] == pytest.approx(1.3, abs=0.1)
     need = min_packable_count(d, 0.4, 2.0, **shape)
     assert bed_depth_estimate(need, d, 0.4, **shape)[2] >= 2.0 > bed_depth_estimate(need - 1, d, 0.4, **shape)[2]
-    monkeypatch.setattr(packing, "pack", lambda *a, **k: pytest.fail("a deposition was started"))
+    monkeypatch.setattr(deposition, "pack", lambda *a, **k: pytest.fail("a deposition was started"))
     with pytest.raises(SceneError, match=rf"particles.count = 200 .* set particles.count ≥ {need}"):
         scene_packing(load_scene("default", overrides=["particles.count=200", "particles.seed=0"]))
 

@@ -4,7 +4,7 @@
 import numpy as np
 import pytest
 
-import warp_lbmdem.packing as packing_mod
+import warp_lbmdem.deposition as deposition_mod
 from warp_lbmdem.scene import load_scene
 from warp_lbmdem.simulation import scene_packing
 
@@ -16,7 +16,7 @@ def test_a_generated_bed_is_deposited_on_the_cpu_whatever_the_run_device(monkeyp
         seen.update(kw)
         raise RuntimeError("stop before the deposition")
 
-    monkeypatch.setattr(packing_mod, "pack", fake_pack)
+    monkeypatch.setattr(deposition_mod, "pack", fake_pack)
     with pytest.raises(RuntimeError, match="stop before"):
         scene_packing(load_scene("default", overrides=["particles.seed=3"]))
     assert seen["device"] == "cpu" and seen["seed"] == 3
@@ -26,7 +26,8 @@ def test_the_cpu_deposition_is_deterministic(tmp_path):
     """Two CPU depositions of the same grains and seed (one deposition each, as a scene's calibrated packing
     is made): the same grains bit for bit, the same fingerprint, and the saved file (written atomically: no
     temporary left) reads back as the same bed."""
-    from warp_lbmdem.packing import Packing, pack
+    from warp_lbmdem.deposition import pack
+    from warp_lbmdem.packing import Packing
     from warp_lbmdem.run import packing_fingerprint
 
     kw = dict(target_porosity=None, n_particles=240, seed=5, deposition_s=0.36, device="cpu", aspect=3.0,

@@ -832,7 +832,7 @@ def plan_memory(scene, packing=None, device=None, levels=None, device_info=None,
 
     packing : the Packing the run will use (its box and grains), or None: a packing file named by the
         scene is read (numpy only); a generated packing's box is estimated from the grading, the
-        porosity and particles.count as :func:`warp_lbmdem.packing.pack` will make it.
+        porosity and particles.count as :func:`warp_lbmdem.deposition.pack` will make it.
     device : the Warp device (name or Device) whose memory bounds the run.
     levels : cells per diameter to plan (default: run.resolutions, else domain.cells_per_diameter).
     device_info : (total bytes or None, alias, is_cuda) instead of asking Warp (tests, re-planning).

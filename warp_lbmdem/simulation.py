@@ -1246,7 +1246,7 @@ def check_packable(scene, seed=None):
     """The packing a scene generates must leave its central region 2 d_max deep (what pack() checks on the
     deposited bed), else a SceneError with the grain count needed: checked before any DEM step (and by
     ``lbmdem run --plan``). Returns the size distribution."""
-    from .packing import SizeDistribution, bed_depth_estimate, min_packable_count
+    from .deposition import SizeDistribution, bed_depth_estimate, min_packable_count
 
     p = scene.particles
     seed = p.seed if seed is None else seed
@@ -1271,7 +1271,8 @@ def check_packable(scene, seed=None):
 
 
 def _scene_packing(scene, log=None):
-    from .packing import Packing, pack
+    from .deposition import pack
+    from .packing import Packing
 
     log = log or (lambda msg: None)
     p = scene.particles

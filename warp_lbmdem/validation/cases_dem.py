@@ -9,7 +9,7 @@ reference, so that ``tests/test_dem.py``, ``tests/test_packing.py`` and ``lbmdem
 * :func:`hertz_wall_impact` — elastic impact: F_max, δ_max, t_c vs Hertz theory;
 * :func:`restitution_wall` — rebound ratio vs the material's e;
 * :func:`oblique_impact` — gross sliding: Δv_t = μ(1 + e)v_n, ω = 5Δv_t/(2R);
-* :func:`packing_to_porosity` — :func:`warp_lbmdem.packing.pack` to a target porosity, re-measured.
+* :func:`packing_to_porosity` — :func:`warp_lbmdem.deposition.pack` to a target porosity, re-measured.
 """
 
 import math
@@ -129,7 +129,8 @@ def packing_to_porosity(target=0.40, n_particles=300, tolerance=0.01, seed=3, de
 
     Returns dict(porosity, remeasured, uncertainty, target, max_overlap, packing, seconds).
     """
-    from ..packing import measure_porosity, pack
+    from ..deposition import pack
+    from ..packing import measure_porosity
 
     t0 = time.perf_counter()
     p = pack(target, n_particles=n_particles, tolerance=tolerance, seed=seed, device=device, **pack_kw)

@@ -99,7 +99,7 @@ def fluidization_overrides(quick=True):
     return []
 
 
-# the deposition parameter s the porosity search of quick_bed finds for a seed (packing.pack's start_s, the
+# the deposition parameter s the porosity search of quick_bed finds for a seed (deposition.pack's start_s, the
 # scene key particles.deposition_s): one deposition instead of the search's 3-6, the same bed bit for bit
 # (27 s against 150 s on a 2-core CPU); the porosity is re-measured and the search runs if it misses
 QUICK_BED_DEPOSITION_S = {2: 0.3463276043474861}
@@ -111,7 +111,7 @@ def quick_bed(seed=2, calibrate=False):
 
     Packed once per process and seed (the callers only read it); from the known deposition parameter
     of the seed (QUICK_BED_DEPOSITION_S) unless ``calibrate`` (the whole porosity search)."""
-    from ..packing import pack
+    from ..deposition import pack
 
     start = None if calibrate else QUICK_BED_DEPOSITION_S.get(seed)
     return pack(target_porosity=0.40, n_particles=300, lateral="periodic", seed=seed, aspect=3.0, floor_margin=1.0,
