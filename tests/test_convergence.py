@@ -1,4 +1,4 @@
-"""Tests of warp_lbmdem.convergence (pure numpy: no Warp, fast)."""
+"""Tests of warp_lbmdem.convergence and warp_lbmdem.prolong (pure numpy: no Warp, fast)."""
 
 import json
 import math
@@ -14,9 +14,9 @@ from warp_lbmdem.convergence import (
     gci,
     linear_resolution,
     observed_order,
-    prolong_field,
     richardson,
 )
+from warp_lbmdem.prolong import prolong_field
 
 
 # --------------------------------------------------------------------------------------

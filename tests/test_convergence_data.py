@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from warp_lbmdem.convergence import CONVERGENCE_DATA
+from warp_lbmdem.convergence_model import CONVERGENCE_DATA
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDIES = [ROOT / "docs" / "accuracy" / "default_bed_resolution_cpu.jsonl",

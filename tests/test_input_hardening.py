@@ -158,7 +158,7 @@ def test_a_key_a_kind_ignores_is_refused():
     del d["domain"]["lateral"]
     sc = scene_from_dict(d)
     assert sc.domain.lateral == "walls"
-    from warp_lbmdem.convergence import discretisation_estimate_for
+    from warp_lbmdem.convergence_model import discretisation_estimate_for
 
     assert "open on its sides" not in discretisation_estimate_for(sc)["basis"]
     with pytest.raises(SceneError, match="domain.size_m is used only by"):

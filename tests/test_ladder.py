@@ -10,7 +10,7 @@ import pytest
 from warp_lbmdem.bench import lattice_bed
 from warp_lbmdem.cli import main
 from warp_lbmdem.convergence import convergence_study
-from warp_lbmdem.convergence import CONVERGENCE_DATA, discretisation_estimate_for
+from warp_lbmdem.convergence_model import CONVERGENCE_DATA, discretisation_estimate_for
 from warp_lbmdem.ladder import run_ladder
 from warp_lbmdem.scene import load_scene
 from warp_lbmdem.simulation import Simulation
@@ -260,7 +260,7 @@ def test_first_ladder_ratio_takes_every_packing_to_the_limit():
 def test_measured_model_takes_every_packing_to_the_limit():
     """run.sample_resolutions = "model": each packing's one level divided by 1 + e of the measured
     convergence model, its band ± the model's uncertainty, which is the band's grid part."""
-    from warp_lbmdem.convergence import model_correction
+    from warp_lbmdem.convergence_model import model_correction
     from warp_lbmdem.ladder import _sample_k, samples_summary
 
     mc = model_correction("interpolated", "parabolic", 16)

@@ -265,7 +265,7 @@ def test_the_default_plan_takes_each_packing_to_the_limit_by_the_measured_model(
     """The default scene's plan (run.sample_resolutions = "model") through the CLI, on two of its packings and
     shortened: each packing's one level at 8 cells/d50 divided by 1 + e of the measured model, the grid part
     that correction's uncertainty, and the printed line naming both parts."""
-    from warp_lbmdem.convergence import model_correction
+    from warp_lbmdem.convergence_model import model_correction
 
     out = tmp_path / "m"
     rc = main(["run", "--out", str(out), "--quiet", "--set", "particles.seeds=[0, 1]", "--set",

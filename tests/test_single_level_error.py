@@ -9,7 +9,7 @@ import pytest
 
 from warp_lbmdem.bench import lattice_bed
 from warp_lbmdem.cli import main
-from warp_lbmdem.convergence import discretisation_estimate_for
+from warp_lbmdem.convergence_model import discretisation_estimate_for
 from warp_lbmdem.ladder import single_level_line
 from warp_lbmdem.references import duct_k
 from warp_lbmdem.scene import load_scene

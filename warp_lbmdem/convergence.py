@@ -1,9 +1,9 @@
-"""Grid convergence of a scalar result (the permeability k) and prolongation of LBM fields.
+"""Grid convergence of a scalar result (the permeability k): observed order, Richardson, GCI.
 
 Pure numpy + math: no Warp, safe to import anywhere (post-processing, reports, tests).
 
-Part 1 — Grid Convergence Index
-===============================
+Grid Convergence Index
+======================
 
 A scalar ``f`` (here the permeability k, in any unit: the relative quantities below do not
 depend on it) is computed at several resolutions ``N`` (cells per grain diameter, so the
@@ -48,24 +48,16 @@ Functions: :func:`observed_order`, :func:`richardson`, :func:`gci`,
 :func:`convergence_study` (→ :class:`ConvergenceStudy`), :func:`fit_power_law`
 (→ :class:`PowerLaw`), :func:`discretisation_estimate`, :func:`linear_resolution`.
 
-Part 2 — prolongation
-=====================
-
-:func:`prolong_field` interpolates a steady lattice field (ρ, u, …) from a coarse lattice
-to a finer one, to start a finer level from a coarser level's solution.  Array layout as in
-:mod:`warp_lbmdem.lbm`: fields are (nz, ny, nx) or (nz, ny, nx, 3); ``origin``, ``dx``,
-``shape`` and ``periodic`` are given in (x, y, z) order; cell (i, j, k) has its centre at
-origin + ((i, j, k) + 0.5) dx (``origin`` is the lattice corner, as in
-:class:`warp_lbmdem.coupling.PsmLattice`).
+The prolongation of a lattice field between resolutions is :mod:`warp_lbmdem.prolong`; the default
+bed's measured convergence (the single-level estimate and the model correction) is
+:mod:`warp_lbmdem.convergence_model`.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -81,7 +73,6 @@ __all__ = [
     "fit_power_law",
     "discretisation_estimate",
     "linear_resolution",
-    "prolong_field",
 ]
 
 FS_THREE_LEVELS = 1.25  #: Roache's safety factor with an observed order (≥ 3 levels)
@@ -645,304 +636,3 @@ def convergence_study(N, f, expected_order=2.0, order_bounds=(0.5, 1.5), p_sprea
         e_ext=float(e_ext), gci_fine=g.gci_fine, gci_23=g.gci_23, safety=g.safety, band_low=g.band_low,
         band_high=g.band_high, asymptotic_ratio=float(a_ratio), asymptotic_ratio_expected=float(a_ratio_pe),
         asymptotic=bool(asymptotic), warnings=warnings)
-
-
-# --------------------------------------------------------------------------------------
-# prolongation
-# --------------------------------------------------------------------------------------
-
-def _as3(v, name):
-    a = np.broadcast_to(np.asarray(v, dtype=np.float64), (3,)).copy()
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be finite, got {v}")
-    return a
-
-
-def _axis_stencil(n_c, o_c, d_c, n_f, o_f, d_f, periodic):
-    """Linear-interpolation stencil along one axis: indices i0, i1 (length n_f) and weight w
-    of i1.  Fine centre x = o_f + (j + 0.5) d_f; coarse continuous index t = (x − o_c)/d_c − 0.5."""
-    t = (o_f + (np.arange(n_f) + 0.5) * d_f - o_c) / d_c - 0.5
-    if periodic:
-        i0 = np.floor(t)
-        w = t - i0
-        i0 = i0.astype(np.int64) % n_c
-        i1 = (i0 + 1) % n_c
-    else:
-        t = np.clip(t, 0.0, n_c - 1.0)
-        i0 = np.minimum(np.floor(t).astype(np.int64), max(n_c - 2, 0))
-        w = t - i0
-        i1 = np.minimum(i0 + 1, n_c - 1)
-        w = np.where(i1 == i0, 0.0, w)
-    return i0, i1, w
-
-
-def _interp_separable(arr, stencils, dtype):
-    """Trilinear interpolation of arr (nz, ny, nx, ...) with per-axis stencils, axis by axis."""
-    out = arr
-    for axis, (i0, i1, w) in zip((2, 1, 0), stencils):  # x, y, z
-        shape = [1] * out.ndim
-        shape[axis] = w.size
-        ww = w.astype(dtype).reshape(shape)
-        a0 = np.take(out, i0, axis=axis)
-        a1 = np.take(out, i1, axis=axis)
-        a1 -= a0
-        a1 *= ww
-        a0 += a1
-        out = a0
-    return out
-
-
-def _extend_into_solid(values, filled, passes, periodic):
-    """Fill unfilled cells with the mean of their filled face neighbours, ``passes`` times.
-
-    values (nz, ny, nx[, c]), filled bool (nz, ny, nx).  Non-periodic axes do not wrap.
-    Returns (values, filled) copies; an approximation of "the nearest fluid value" within
-    ``passes`` cells (cells further from any fluid stay unfilled)."""
-    v = np.array(values, copy=True)
-    ok = filled.copy()
-    extra = v.ndim - 3
-    for _ in range(passes):
-        if ok.all():
-            break
-        acc = np.zeros_like(v)
-        cnt = np.zeros(ok.shape, dtype=np.int32)
-        for axis, per in zip((2, 1, 0), periodic):  # x, y, z
-            n = ok.shape[axis]
-            for shift in (1, -1):
-                if n == 1 and not per:
-                    continue
-                vs = np.roll(v, shift, axis=axis)
-                os_ = np.roll(ok, shift, axis=axis)
-                if not per:  # drop the wrapped-around slab
-                    sl = [slice(None)] * 3
-                    sl[axis] = 0 if shift == 1 else n - 1
-                    os_[tuple(sl)] = False
-                m = os_[(...,) + (None,) * extra] if extra else os_
-                acc += np.where(m, vs, 0)
-                cnt += os_
-        new = (~ok) & (cnt > 0)
-        if not new.any():
-            break
-        c = cnt[(...,) + (None,) * extra] if extra else cnt
-        with np.errstate(divide="ignore", invalid="ignore"):
-            mean = acc / np.maximum(c, 1)
-        nm = new[(...,) + (None,) * extra] if extra else new
-        v = np.where(nm, mean, v)
-        ok |= new
-    return v, ok
-
-
-def prolong_field(values, origin_coarse, dx_coarse, shape_fine, origin_fine, dx_fine,
-                  periodic=(True, True, False), weight=None, min_weight=1e-6, fill_passes=3):
-    """Trilinear prolongation of a cell-centred lattice field to a finer (or any) lattice.
-
-    Parameters
-    ----------
-    values : ndarray (nz, ny, nx) or (nz, ny, nx, C) (e.g. C = 3 for u), sampled at the
-        coarse cell centres origin_coarse + ((i, j, k) + 0.5) dx_coarse.
-    origin_coarse, origin_fine : lattice corners, (x, y, z), same length unit as dx.
-    dx_coarse, dx_fine : cell sizes (scalar, or (dx, dy, dz)).
-    shape_fine : **(nx, ny, nz)** of the fine lattice — the order of
-        :attr:`warp_lbmdem.lbm.FluidModel.shape`; the result is (nz, ny, nx[, C]).
-    periodic : per axis (x, y, z).  A periodic axis wraps with period n_coarse · dx_coarse;
-        a non-periodic one clamps to the edge values (constant extrapolation beyond the
-        first/last coarse centre).
-    weight : optional (nz, ny, nx) fluid fraction of the coarse lattice (1 fluid, 0 solid,
-        fractions for partially solid cells).  Then values·weight and weight are
-        interpolated separately and divided where the interpolated weight > ``min_weight``,
-        so the u = 0, ρ = 1 stored in solid cells does not pull the fluid values near grain
-        surfaces.  Fine cells whose eight coarse neighbours are all solid take the
-        "nearest fluid value": the fluid values are first extended into the solid by
-        ``fill_passes`` passes of face-neighbour averaging, then interpolated the same way;
-        cells further than that from any fluid get 0.
-    min_weight : threshold on the interpolated weight.
-    fill_passes : reach (in coarse cells) of the nearest-fluid fallback.
-
-    Returns
-    -------
-    ndarray (nz_f, ny_f, nx_f[, C]), float32 for float32 input, else float64.
-
-    Fully vectorised (per-axis gathers; no loop over cells): memory a few times the output.
-    Linear fields are reproduced exactly between the first and last coarse centres.
-    """
-    v = np.asarray(values)
-    if v.ndim not in (3, 4):
-        raise ValueError(f"values must be (nz, ny, nx) or (nz, ny, nx, C), got shape {v.shape}")
-    dtype = np.float32 if v.dtype == np.float32 else np.float64
-    v = v.astype(dtype, copy=False)
-    nz, ny, nx = v.shape[:3]
-    nfx, nfy, nfz = (int(s) for s in shape_fine)
-    if min(nfx, nfy, nfz) < 1:
-        raise ValueError(f"shape_fine must be three positive cell counts (nx, ny, nz), got {shape_fine}")
-    oc, of = _as3(origin_coarse, "origin_coarse"), _as3(origin_fine, "origin_fine")
-    dc, df = _as3(dx_coarse, "dx_coarse"), _as3(dx_fine, "dx_fine")
-    if np.any(dc <= 0) or np.any(df <= 0):
-        raise ValueError("dx_coarse and dx_fine must be positive")
-    per = tuple(bool(b) for b in periodic)
-    if len(per) != 3:
-        raise ValueError(f"periodic must have three entries (x, y, z), got {periodic}")
-    stencils = [_axis_stencil(nc, oc[a], dc[a], nf, of[a], df[a], per[a])
-                for a, (nc, nf) in enumerate(((nx, nfx), (ny, nfy), (nz, nfz)))]
-
-    if weight is None:
-        return _interp_separable(v, stencils, dtype)
-
-    wgt = np.asarray(weight, dtype=dtype)
-    if wgt.shape != (nz, ny, nx):
-        raise ValueError(f"weight must have shape (nz, ny, nx) = {(nz, ny, nx)}, got {wgt.shape}")
-    wgt = np.clip(wgt, 0.0, 1.0)
-    wv = wgt[..., None] if v.ndim == 4 else wgt
-    num = _interp_separable(v * wv, stencils, dtype)
-    den = _interp_separable(wgt, stencils, dtype)
-    good = den > min_weight
-    dd = den[..., None] if v.ndim == 4 else den
-    # where the weight vanishes, divide by 1 (those cells are replaced below)
-    out = num / np.where(dd > min_weight, dd, 1.0).astype(dtype)
-    bad = ~good
-    if bad.any():
-        gm = good[..., None] if v.ndim == 4 else good
-        out = np.where(gm, out, 0).astype(dtype)
-        if fill_passes > 0:
-            ve, ok = _extend_into_solid(v * (wv > 0), wgt > 0, fill_passes, per)
-            # gather-based trilinear interpolation only at the bad fine cells
-            kz, jy, ix = np.nonzero(bad)
-            (x0, x1, wx), (y0, y1, wy), (z0, z1, wz) = stencils
-            okf = ok.astype(dtype)
-            vo = ve * (okf[..., None] if v.ndim == 4 else okf)
-            n2 = 0
-            d2 = 0
-            for zi, fz in ((z0[kz], 1 - wz[kz]), (z1[kz], wz[kz])):
-                for yi, fy in ((y0[jy], 1 - wy[jy]), (y1[jy], wy[jy])):
-                    for xi, fx in ((x0[ix], 1 - wx[ix]), (x1[ix], wx[ix])):
-                        c = (fz * fy * fx).astype(dtype)
-                        d2 = d2 + c * okf[zi, yi, xi]
-                        n2 = n2 + (c[:, None] if v.ndim == 4 else c) * vo[zi, yi, xi]
-            d2c = d2[:, None] if v.ndim == 4 else d2
-            fill = np.where(d2c > min_weight, n2 / np.where(d2c > min_weight, d2c, 1.0), 0)
-            out[kz, jy, ix] = fill.astype(dtype)
-    return out
-
-
-# ---------------------------------------------------------------------------- single levels
-# the default bed's measured convergence per boundary model (scripts/fit_convergence_model.py writes it
-# from levels of 6 to 64 cells/d on the CPU and an H100, docs/accuracy.md), as k(N) = k_inf + a N^-p
-# [+ b N^-q], k_inf the bed's measured grid limit (its "limit" record)
-CONVERGENCE_DATA = Path(__file__).parent / "data" / "convergence_default_bed.json"
-
-
-def _model_key(scene):
-    f = scene.fluid
-    return f"interpolated:{f.interpolation}" if f.solid_boundary == "interpolated" else f.solid_boundary
-
-
-def _estimate_does_not_apply(scene):
-    """Why the default bed's measured convergence says nothing of this scene's error (None: it applies)."""
-    kind = scene.kind
-    if kind == "sphere_array":
-        return ("a regular array's error is not a random bed's (at 8 cells/d its K moves by several % with "
-                "the spheres' place within their cells, and its sign changes: docs/accuracy.md §2.2a); "
-                "lbmdem validate zick_homsy_interpolated gives the error against Zick & Homsy")
-    if kind == "image":
-        return ("a voxel image's geometry is not the bed's spheres; run.resolutions (image.cells_per_voxel "
-                "levels) measures this sample's own")
-    if kind in ("permeability", "fluidization") and not scene.particles.frozen:
-        return ("moving grains (particles.frozen = false) are partially saturated cells whose error is "
-                "measured only for frozen beds")
-    if kind == "fluidization":
-        return "a fluidisation run's k is that of a bed that moves; no convergence is measured for it"
-    if kind == "poiseuille":
-        return ("a duct open on its sides (domain.lateral is not \"walls\") has no exact flow to compare with"
-                if scene.domain.lateral != "walls" else "the run gave no positive k to compare with the exact duct flow")
-    if kind != "permeability":
-        return f"scene.kind = {kind!r} has no measured convergence"
-    return None
-
-
-def discretisation_estimate_for(scene, n=None):
-    """The relative discretisation error of a single run at n cells/d (default the scene's), from the
-    default bed's measured convergence of the scene's boundary model: {"relative": e (k_run =
-    k_inf (1 + e), e relative to the grid-converged k), "basis": text}, or {"relative": nan, "basis":
-    why unknown}.  Only a frozen bed of spheres (scene.kind = "permeability") takes the bed's model;
-    every other scene that prints a k gets "unknown" with the reason and what measures it."""
-    why = _estimate_does_not_apply(scene)
-    if why is not None:
-        return {"relative": float("nan"), "basis": f"unknown: {why}"}
-    n = int(scene.domain.cells_per_diameter if n is None else n)
-    key = _model_key(scene)
-    try:
-        data = json.loads(CONVERGENCE_DATA.read_text())
-    except (OSError, ValueError):
-        return {"relative": float("nan"), "basis": "unknown: no measured convergence model is installed"}
-    model = data.get("models", {}).get(key)
-    if model is None:
-        return {"relative": float("nan"), "basis": f"unknown: no measured convergence model for {key}"}
-    lo, hi = model["levels"][0], model["levels"][-1]
-    # relative to the grid-converged k (the convention of docs/accuracy.md's tables): k_run = k_inf (1 + e),
-    # e = a N^-p / k_inf (discretisation_estimate's is relative to the run's own k instead)
-    # (a second term b N^-q where the measured error changes sign between the levels)
-    k_inf, a, p, b, q = (float(model.get(x, 0.0)) for x in ("k_inf", "a", "p", "b", "q"))
-    e = (_model_term(a, p, n) + _model_term(b, q, n)) / k_inf if k_inf > 0 and math.isfinite(k_inf) else float("nan")
-    if not math.isfinite(e):
-        return {"relative": float("nan"), "basis": f"unknown: the measured convergence model for {key} is not usable "
-                                                   f"(k_inf = {k_inf:g})"}
-    note = "" if lo <= n <= hi else f"; {n} cells/d is outside the measured {lo}-{hi}"
-    return {"relative": e, "basis": f"the default bed's measured convergence with {key} ({lo}-{hi} cells/d, "
-                                    f"docs/accuracy.md): an estimate for other beds{note}; "
-                                    f"lbmdem run --converge measures this sample's own", "model": key}
-
-
-#: the coverage factor of the model correction's standard uncertainties (its residual, the error's spread
-#: between packings): about 95 %, as the band's sampling part
-MODEL_COVERAGE = 2.0
-
-
-def model_correction(solid_boundary: str, interpolation: str, n: int):
-    """The measured convergence model's correction of a run at n cells/d50 to the grid limit
-    (``run.sample_resolutions = "model"``): {"relative": e (k_run = k_inf (1 + e)), "uncertainty": u
-    (relative half-width, √(the limit's half-range² + (2 × the model's residual rms)² + (2 × the error's
-    standard deviation between packings)²): about 95 %, the residual and the spread being standard
-    deviations, the limit's range a bound), "packing_spread_relative", "model",
-    "levels", "basis"}, or {"error": why it cannot be used} (no model for the boundary, n outside the
-    measured levels, no measured limit)."""
-    key = f"interpolated:{interpolation}" if solid_boundary == "interpolated" else solid_boundary
-    try:
-        data = json.loads(CONVERGENCE_DATA.read_text())
-    except (OSError, ValueError):
-        return {"error": "no measured convergence model is installed"}
-    models = data.get("models", {})
-    model = models.get(key)
-    if model is None:
-        return {"error": f"no measured convergence model for fluid.solid_boundary {key!r} "
-                         f"(measured: {', '.join(sorted(models))})"}
-    lo, hi = int(model["levels"][0]), int(model["levels"][-1])
-    if not lo <= int(n) <= hi:
-        return {"error": f"domain.cells_per_diameter = {n} is outside the levels measured with {key}, {lo}..{hi}"}
-    limit = data.get("limit") or {}
-    k_inf = float(model.get("k_inf", float("nan")))
-    rng = limit.get("range_m_s")
-    if not rng or not k_inf > 0:
-        return {"error": "the convergence data hold no measured grid limit"}
-    a, p, b, q = (float(model.get(x, 0.0)) for x in ("a", "p", "b", "q"))
-    e = (_model_term(a, p, n) + _model_term(b, q, n)) / k_inf
-    half = 0.5 * (float(rng[1]) - float(rng[0])) / k_inf
-    resid = float(model.get("residual_rms_relative", float("nan")))
-    # the error differs from packing to packing: its spread measured at this level, or at the nearest coarser
-    # level measured (coarser levels spread more)
-    sp = model.get("packing_spread") or {}
-    at = [(lv, sd) for lv, sd in zip(sp.get("levels", ()), sp.get("sd_relative", ())) if lv <= int(n)]
-    if not at:
-        measured = ", ".join(str(x) for x in sp.get("levels", ())) or "none"
-        return {"error": f"the packing-to-packing spread of the error with {key} is not measured at or below "
-                         f"{n} cells/d50 (measured at: {measured}): each packing's correction would hold an unknown "
-                         f"error"}
-    lv_sd, spread = at[-1]
-    u = math.sqrt(half**2 + (MODEL_COVERAGE * resid) ** 2 + (MODEL_COVERAGE * spread) ** 2)
-    if not (math.isfinite(e) and math.isfinite(u)):
-        return {"error": f"the measured convergence model for {key} is not usable"}
-    return {"relative": float(e), "uncertainty": float(u), "model": key, "levels": [lo, hi],
-            "packing_spread_relative": float(spread),
-            "basis": f"the default bed's measured convergence with {key} ({lo}-{hi} cells/d50): the run's k at {n} "
-                     f"cells/d50 is {e * 100:+.2f} % from the grid limit; the band's grid part is the limit's half-range "
-                     f"{half * 100:.2f} % ⊕ {MODEL_COVERAGE:g} × the model's residual {resid * 100:.2f} % ⊕ "
-                     f"{MODEL_COVERAGE:g} × the error's spread between packings {spread * 100:.2f} % (measured at "
-                     f"{lv_sd} cells/d50)"}

@@ -628,7 +628,7 @@ def _samples_phrase(seeds, out_dir, i, exc):
 def _sample_k(per, n0=None, model=None):
     """Each sample's k: its own (a ladder's extrapolated k, or its one level's); with ``n0`` (the first
     sample alone ran the ladder) every other sample's level at n0 cells/d50 times the first ladder's ratio
-    of extrapolated k to its level at n0; with ``model`` (convergence.model_correction: run.sample_resolutions
+    of extrapolated k to its level at n0; with ``model`` (convergence_model.model_correction: run.sample_resolutions
     = "model") every sample's one level divided by 1 + e, its band ± the model's uncertainty."""
     if model is not None:
         out = []

@@ -1095,8 +1095,8 @@ def check_model_plan(scene):
     """``run.sample_resolutions = "model"`` with particles.seeds: the measured model applies to this scene's
     boundary, level and sand, else a SceneError saying why and what runs instead.  Checked when the plan runs
     (``lbmdem run``, ``--plan``), before any packing is made, not when a scene is loaded: a Simulation of one
-    of its beds does not use the plan.  Returns the model correction (convergence.model_correction)."""
-    from .convergence import model_correction
+    of its beds does not use the plan.  Returns the model correction (convergence_model.model_correction)."""
+    from .convergence_model import model_correction
 
     f, n = scene.fluid, scene.domain.cells_per_diameter
     instead = ('set run.sample_resolutions = "first" with run.resolutions (a ladder on the first packing measures '

@@ -168,7 +168,7 @@ class Simulation:
     def start_from(self, fields):
         """Start the fluid from another resolution's steady flow (:meth:`steady_fields`), interpolated
         onto this lattice (trilinear, weighted by the fluid fraction) and set at equilibrium."""
-        from .convergence import prolong_field
+        from .prolong import prolong_field
 
         m = self.fluid_model
         drive, drive_si = self._drive()
@@ -1135,7 +1135,7 @@ class Simulation:
                                 "cell_m": self.array_cell_m, "solid_fraction": sc.particles.solid_fraction,
                                 "drag_K": K}
         if sc.kind in ("permeability", "fluidization", "sphere_array", "poiseuille", "image"):
-            from .convergence import discretisation_estimate_for
+            from .convergence_model import discretisation_estimate_for
 
             r.extra["discretisation"] = discretisation_estimate_for(sc)
             if sc.kind == "poiseuille" and sc.domain.lateral == "walls" and r.k_m_s > 0:  # exact: the duct's flow

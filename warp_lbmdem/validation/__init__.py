@@ -579,7 +579,7 @@ def _default_bed_ladder(quick, device, precision):
     import json
     import tempfile
 
-    from ..convergence import CONVERGENCE_DATA
+    from ..convergence_model import CONVERGENCE_DATA
     from ..ladder import run_ladder
     from ..scene import load_scene
 
