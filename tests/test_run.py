@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from warp_lbmdem.cli import main
-from warp_lbmdem.output import load_checkpoint
+from warp_lbmdem.checkpoints import load_checkpoint
 from warp_lbmdem.packing import Packing
 from warp_lbmdem.run import run_scene
 from warp_lbmdem.scene import load_scene
@@ -265,7 +265,7 @@ def test_the_default_plan_takes_each_packing_to_the_limit_by_the_measured_model(
     """The default scene's plan (run.sample_resolutions = "model") through the CLI, on two of its packings and
     shortened: each packing's one level at 8 cells/d50 divided by 1 + e of the measured model, the grid part
     that correction's uncertainty, and the printed line naming both parts."""
-    from warp_lbmdem.convergence import model_correction
+    from warp_lbmdem.convergence_model import model_correction
 
     out = tmp_path / "m"
     rc = main(["run", "--out", str(out), "--quiet", "--set", "particles.seeds=[0, 1]", "--set",
@@ -292,7 +292,7 @@ def test_a_resumed_sample_set_keeps_only_samples_that_ran_what_it_asks(default_s
     single level's k with extrapolated ones."""
     import shutil
 
-    from warp_lbmdem.output import INCOMPLETE_MARKER
+    from warp_lbmdem.run_folder import INCOMPLETE_MARKER
 
     def interrupted(name):
         out = tmp_path / name

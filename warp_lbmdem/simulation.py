@@ -168,7 +168,7 @@ class Simulation:
     def start_from(self, fields):
         """Start the fluid from another resolution's steady flow (:meth:`steady_fields`), interpolated
         onto this lattice (trilinear, weighted by the fluid fraction) and set at equilibrium."""
-        from .convergence import prolong_field
+        from .prolong import prolong_field
 
         m = self.fluid_model
         drive, drive_si = self._drive()
@@ -1135,7 +1135,7 @@ class Simulation:
                                 "cell_m": self.array_cell_m, "solid_fraction": sc.particles.solid_fraction,
                                 "drag_K": K}
         if sc.kind in ("permeability", "fluidization", "sphere_array", "poiseuille", "image"):
-            from .convergence import discretisation_estimate_for
+            from .convergence_model import discretisation_estimate_for
 
             r.extra["discretisation"] = discretisation_estimate_for(sc)
             if sc.kind == "poiseuille" and sc.domain.lateral == "walls" and r.k_m_s > 0:  # exact: the duct's flow
@@ -1246,7 +1246,7 @@ def check_packable(scene, seed=None):
     """The packing a scene generates must leave its central region 2 d_max deep (what pack() checks on the
     deposited bed), else a SceneError with the grain count needed: checked before any DEM step (and by
     ``lbmdem run --plan``). Returns the size distribution."""
-    from .packing import SizeDistribution, bed_depth_estimate, min_packable_count
+    from .deposition import SizeDistribution, bed_depth_estimate, min_packable_count
 
     p = scene.particles
     seed = p.seed if seed is None else seed
@@ -1271,7 +1271,8 @@ def check_packable(scene, seed=None):
 
 
 def _scene_packing(scene, log=None):
-    from .packing import Packing, pack
+    from .deposition import pack
+    from .packing import Packing
 
     log = log or (lambda msg: None)
     p = scene.particles
