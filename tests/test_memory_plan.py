@@ -262,7 +262,7 @@ def test_cli_plan_prints_the_plan_and_allocates_nothing(tmp_path, capsys, monkey
     assert rc == 0
     assert not out.exists()
     sc = load_scene("default")
-    for n in sc.run.resolutions:
+    for n in sc.run.resolutions or (sc.domain.cells_per_diameter,):  # (the default's packings: one level each)
         assert f"level {n} cells/d: lattice" in text
     assert "cells" in text and "fluid" in text and "PSM" in text and "steps: at most 3,000 fluid steps" in text
     assert "peak:" in text and "allowed" in text
@@ -272,7 +272,8 @@ def test_cli_memory_limit_refuses_with_exit_2(tmp_path, capsys):
     rc = main(["run", "--plan", "--device", "cpu", "--memory-limit-gb", "0.05"])
     captured = capsys.readouterr()
     assert rc == 2
-    assert "run.memory_limit_gb = 0.05" in captured.err and "domain.cells_per_diameter" in captured.err
+    # (at the default's 8 cells/d50 the grains come first; even 4 cells/d50 would not fit in 0.05 GiB)
+    assert "run.memory_limit_gb = 0.05" in captured.err and "lower particles.count = 300" in captured.err
     assert "Traceback" not in captured.err
     rc = main(["run", "--plan", "--device", "cpu", "--memory-limit-gb", "-1"])
     assert rc == 2 and "run.memory_limit_gb must be > 0" in capsys.readouterr().err
