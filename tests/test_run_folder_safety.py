@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from warp_lbmdem.checkpoints import latest_checkpoint
 from warp_lbmdem.cli import main
 from warp_lbmdem.run_folder import INCOMPLETE_MARKER, LOCK_NAME, PROLONG_FIELDS, RunFolder, foreign_entries
 
@@ -340,6 +341,10 @@ def test_sigterm_ends_with_a_message_and_exit_1(tmp_path):
                                  "run.min_steps=10000000", "run.checkpoint_interval=100"])])
     try:
         _wait_for(out / "checkpoints", proc)
+        t0 = time.monotonic()  # a whole checkpoint written (the message then names the newest one)
+        while latest_checkpoint(out / "checkpoints") is None:
+            assert proc.poll() is None and time.monotonic() - t0 < 60, proc.communicate()
+            time.sleep(0.05)
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=60)
     finally:
