@@ -97,3 +97,64 @@ def assert_same_or_close(a, b, on_cpu, tol, what=""):
         scale = float(np.max(np.abs(b))) if b.size else 0.0
         np.testing.assert_allclose(a.astype(np.float64), b.astype(np.float64), rtol=0.0, atol=tol * scale,
                                    err_msg=what)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def shared_scene_packings(tmp_path_factory):
+    """A scene's generated bed, deposited once per test session and shared by every run that asks for the same one.
+
+    A generated bed is a pure function of what ``simulation._scene_packing`` hands to ``packing.pack``: the CPU's
+    DEM adds the contact forces in a fixed order, so the same arguments give the same grains bit for bit
+    (tests/test_same_bed.py::test_the_cpu_deposition_is_deterministic checks that on fresh depositions).  Many
+    tests run the default scene's first packings (about 30 s of launch-bound DEM each on the CPU), so the first
+    deposition of each argument set is pickled to a folder the xdist workers share and later ones read it back,
+    replaying the deposition's log lines.  Only the scene path is cached: ``pack()`` called directly (the
+    deposition tests) always deposits, and a test that replaces ``packing.pack`` (to see that no deposition
+    starts) gets its replacement."""
+    import hashlib
+    import pickle
+
+    from warp_lbmdem import packing, simulation
+
+    base = tmp_path_factory.getbasetemp()
+    folder = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "scene_packings"
+    folder.mkdir(exist_ok=True)
+    real_pack, real_scene_packing = packing.pack, simulation._scene_packing
+
+    def cached_pack(*args, log=None, **kwargs):
+        try:
+            key = hashlib.sha256(pickle.dumps((args, sorted(kwargs.items())))).hexdigest()
+        except Exception:  # (an argument that does not pickle: no caching)
+            return real_pack(*args, log=log, **kwargs)
+        path = folder / f"{key}.pkl"
+        if path.is_file():
+            pk, lines = pickle.loads(path.read_bytes())
+            for line in lines:
+                if log is not None:
+                    log(line)
+            return pk
+        lines = []
+
+        def record(msg):
+            lines.append(msg)
+            if log is not None:
+                log(msg)
+
+        pk = real_pack(*args, log=record, **kwargs)
+        tmp = folder / f"{key}.{os.getpid()}.tmp"
+        tmp.write_bytes(pickle.dumps((pk, lines)))
+        os.replace(tmp, path)  # (atomic: another worker reads a whole file or none)
+        return pk
+
+    def scene_packing_once(scene, log=None):
+        if packing.pack is not real_pack:  # (replaced by a test: leave its replacement to run)
+            return real_scene_packing(scene, log)
+        packing.pack = cached_pack
+        try:
+            return real_scene_packing(scene, log)
+        finally:
+            packing.pack = real_pack
+
+    simulation._scene_packing = scene_packing_once
+    yield folder
+    simulation._scene_packing = real_scene_packing
