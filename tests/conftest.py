@@ -103,18 +103,18 @@ def assert_same_or_close(a, b, on_cpu, tol, what=""):
 def shared_scene_packings(tmp_path_factory):
     """A scene's generated bed, deposited once per test session and shared by every run that asks for the same one.
 
-    A generated bed is a pure function of what ``simulation._scene_packing`` hands to ``packing.pack``: the CPU's
+    A generated bed is a pure function of what ``simulation._scene_packing`` hands to ``deposition.pack``: the CPU's
     DEM adds the contact forces in a fixed order, so the same arguments give the same grains bit for bit
     (tests/test_same_bed.py::test_the_cpu_deposition_is_deterministic checks that on fresh depositions).  Many
     tests run the default scene's first packings (about 30 s of launch-bound DEM each on the CPU), so the first
     deposition of each argument set is pickled to a folder the xdist workers share and later ones read it back,
     replaying the deposition's log lines.  Only the scene path is cached: ``pack()`` called directly (the
-    deposition tests) always deposits, and a test that replaces ``packing.pack`` (to see that no deposition
+    deposition tests) always deposits, and a test that replaces ``deposition.pack`` (to see that no deposition
     starts) gets its replacement."""
     import hashlib
     import pickle
 
-    from warp_lbmdem import packing, simulation
+    from warp_lbmdem import deposition as packing, simulation
 
     base = tmp_path_factory.getbasetemp()
     folder = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "scene_packings"
