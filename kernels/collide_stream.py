@@ -157,9 +157,7 @@ class StepConfig:
     mask: bool = False  # read a per-cell bit mask of bounce-back links instead of 18 neighbour flags
     compact: bool = False  # with mask (no macro): launch over a list of the fluid cells, not the lattice
     fp16_rounding: str = "stochastic"  # stochastic | nearest (biased: slow modes stagnate; a speed probe)
-    solid_write: bool = False  # a probe: cells inside grains write zero populations (whole-lattice launch)
     max_registers: int = 0  # a probe: cap the registers per thread on CUDA (0: the compiler's choice)
-    late_exit: bool = False  # a probe, with bounce_slots: threads of solid cells return after the 19 loads, not before
     flat_index: bool = False  # 19 × cells < 2^31: address populations by one 32-bit index into f's flat view
     # with mask: a population that heads into a solid node is also stored in that node's slot of the
     # opposite direction, which is where the next step's pull reads the bounce-back from (cells
@@ -174,10 +172,6 @@ class StepConfig:
     # half-way bounce-back.  Each cut link (a fluid cell's pull from a solid node, in ascending q)
     # has its coefficients and sources in a compact list (warp_lbmdem.solid_links)
     interpolation: str = "none"
-    # with interpolation: the mass an interpolated link does not return (f*_opp(x) − f_q(x)) is added
-    # to the cell's rest population, so the step conserves mass as the half-way bounce-back does
-    # (off: a probe; the linear rule then drifts by ~1e-9 of the mass a step in a closed box)
-    interpolation_mass_fix: bool = True
     # fp16 dither of a block of a lattice split over MPI ranks: the cell hash takes the global cell
     # index (the local one + seed[2], the block's first cell), so the rounding is one rank's
     global_hash: bool = False
@@ -269,10 +263,6 @@ def make_step_kernel(cfg: StepConfig):
     UNSCALE = FP16 and not RAW
     FLAT = cfg.flat_index
     BSLOT = cfg.bounce_slots and MASK and not FS
-    SOLID_WRITE = cfg.solid_write and MASK and not COMPACT and not BSLOT
-    # the lattice launch's solid threads test the mask only after the pull (their loads wasted, no
-    # load waits on another)
-    LATE_EXIT = cfg.late_exit and BSLOT and not COMPACT and not MACRO
     if cfg.interpolation not in ("none", "linear", "quadratic", "cli", "parabolic"):
         raise ValueError("interpolation must be 'none', 'linear', 'quadratic', 'cli' or 'parabolic', "
                          f"got {cfg.interpolation!r}")
@@ -282,7 +272,6 @@ def make_step_kernel(cfg: StepConfig):
                          "and neither bounce slots nor the compact launch")
     QUAD = cfg.interpolation in ("quadratic", "cli")  # three terms a link
     PARA = cfg.interpolation == "parabolic"  # six (warp_lbmdem.solid_links.PARABOLIC_TERMS)
-    IBB_MASS = IBB and cfg.interpolation_mass_fix
     PERIODIC = (PX, PY, PZ)
     # axes that end in a bounce-back wall (non periodic, not the Zou-He axis)
     WALL = tuple((not PERIODIC[a]) and a != BCA for a in range(3))
@@ -438,8 +427,7 @@ def make_step_kernel(cfg: StepConfig):
             lm = link_mask[cell]
         if wp.static(MASK and not COMPACT and not FS):
             lm = link_mask[cell]
-            if wp.static(not LATE_EXIT):
-                skip = (lm & wp.uint32(1)) != wp.uint32(0)
+            skip = (lm & wp.uint32(1)) != wp.uint32(0)
         if wp.static(SOLID and not MASK):
             fl = flags[cell]
             skip = fl != wp.uint8(0)
@@ -450,10 +438,6 @@ def make_step_kernel(cfg: StepConfig):
                 if wp.static(MACRO):
                     rho_out[cell] = C(1.0)
                     u_out[cell] = V3()
-                if wp.static(SOLID_WRITE):
-                    # probe (benchmarks/gpu_frozen_probe.py): full 32-byte sectors of writes around grains
-                    for q in range(Q):
-                        store_pop(f_out, q, cell, n_cells, S(0.0))
         return lm, fl, skip
 
     @wp.func(inline=True)
@@ -1455,11 +1439,9 @@ def make_step_kernel(cfg: StepConfig):
                         g[q] = v
                         dm_links = dm_links + (v0 - v)
                         li += 1
-                if wp.static(IBB_MASS):
-                    g[0] = g[0] + dm_links
-        if wp.static(LATE_EXIT):
-            if (lm & wp.uint32(1)) != wp.uint32(0):
-                return
+                # the mass an interpolated link does not return (f*_opp(x) − f_q(x)) goes to the rest
+                # population: the step conserves mass as the half-way bounce-back does
+                g[0] = g[0] + dm_links
         # boundaries of faces
         if wp.static(BC_LOW != "none" or BC_HIGH != "none"):
             g = zou_he_faces(g, x, y, z, nx, ny, nz, rho_low, rho_high, u_low)

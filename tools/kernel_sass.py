@@ -34,8 +34,6 @@ VARIANTS = {
                          bounce_slots=True),
     "frozen_lattice_slots": dict(BED, solid=True, psm=True, fixed_grains=True, exchange=False, mask=True,
                                  bounce_slots=True),
-    "frozen_lattice_late_exit": dict(BED, solid=True, psm=True, fixed_grains=True, exchange=False, mask=True,
-                                     bounce_slots=True, late_exit=True),
     "frozen_slots_64regs": dict(BED, solid=True, psm=True, fixed_grains=True, exchange=False, mask=True,
                                 compact=True, bounce_slots=True, max_registers=64),
     "frozen_fluid_storage": dict(BED, solid=True, psm=True, fixed_grains=True, exchange=False, mask=True,
