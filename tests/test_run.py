@@ -283,6 +283,8 @@ def test_the_default_plan_takes_each_packing_to_the_limit_by_the_measured_model(
     assert [p["k_m_s"] for p in d["extra"]["samples"]["samples"]] == pytest.approx(ks, rel=1e-12)
     assert d["k_m_s"] == pytest.approx(np.mean(ks), rel=1e-12)
     assert d["k_uncertainty"]["grid_relative"] == pytest.approx(mc["uncertainty"], rel=1e-9)
+    gm = d["extra"]["samples"]["grid_model"]
+    assert gm["model"] == "interpolated:cli" and gm["relative"] == mc["relative"] and "spread between packings" in gm["basis"]
     assert "mean of 2 packings" in printed and f"grid ±{mc['uncertainty'] * 100:.1f} %" in printed
 
 

@@ -566,6 +566,9 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
         per = _sample_k(per, n0, mc)
         begin()  # (every sample kept: the folder starts here)
         summary = samples_summary(per)
+        if mc is not None:  # what took each packing to the grid limit, and on what basis
+            summary["grid_model"] = {k: mc[k] for k in ("model", "relative", "uncertainty", "packing_spread_relative",
+                                                        "levels", "basis")}
         if last is None:
             last = _results_from_folder(Path(out_dir) / "samples" / f"seed_{seeds[-1]}")
         results = last
