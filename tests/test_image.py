@@ -304,7 +304,8 @@ def _plane_k(sim, planes, fit):
     return float(np.mean(flux)) / float(np.mean(rho[z_a:z_b + 1])) / drho * (z_b - z_a)
 
 
-def test_voxelised_packing_image_against_the_grain_path(tmp_path, device):
+@pytest.mark.parametrize("steady", [pytest.param(True, marks=pytest.mark.slow), False])
+def test_voxelised_packing_image_against_the_grain_path(tmp_path, device, steady):
     """A packing run through the grain path (particles.source = "file", fluid.solid_boundary = "bounce_back",
     8 cells/d) and its solid nodes (sim.solid_links.solid, the bed without the z buffers) run as an image
     (voxel = the bed's Δx, same buffers, lateral periodic, τ, gradient): the same lattice, so the same
@@ -314,7 +315,9 @@ def test_voxelised_packing_image_against_the_grain_path(tmp_path, device):
     measured k_image / k_bed − 1 = −7.3 % (k_bed 0.0687, k_image 0.0636 m/s), of which the bed's two
     planes against a fit over the same span −9.8 % (a jittered simple cubic bed: the planes cut the
     grains at a phase) and the image's longer span +2.7 %. Each path's k is reproduced from the other
-    path's field with its rule to 1e-3; the k's agree within 10 % (figures at run.convergence_tol 1e-5)."""
+    path's field with its rule to 1e-3; the k's agree within 10 % (figures at run.convergence_tol 1e-5).
+    Without ``steady`` (the default suite) both paths run the same 600 steps from rest: the same lattice gives
+    the same transient field, and each k is still the other field measured with its rule."""
     from test_packing_file import A, full_arrays, lattice
 
     from warp_lbmdem.simulation import Simulation
@@ -325,7 +328,8 @@ def test_voxelised_packing_image_against_the_grain_path(tmp_path, device):
     arrays = full_arrays(x, r, nx, ny, nz)
     arrays["region_hi"] = np.array([nx * A, ny * A, (nz - 2) * A])
     np.savez(tmp_path / "bed.npz", **arrays)
-    run = {"max_steps": 20000, "min_steps": 1000, "convergence_tol": 1e-4, "check_interval": 200}
+    run = ({"max_steps": 20000, "min_steps": 1000, "convergence_tol": 1e-4, "check_interval": 200} if steady else
+           {"max_steps": 600, "min_steps": 600, "convergence_tol": 1e-3, "check_interval": 200})
     bed_sc = load_scene("default", ["scene.kind='permeability'", "particles.source='file'",
                                     f"particles.file='{tmp_path / 'bed.npz'}'", "fluid.solid_boundary='bounce_back'",
                                     "domain.cells_per_diameter=8", "domain.lateral='periodic'", "fluid.tau=1.0",
@@ -342,7 +346,7 @@ def test_voxelised_packing_image_against_the_grain_path(tmp_path, device):
                                               "density_kg_m3": f.density_kg_m3},
                          flow={"hydraulic_gradient": bed_sc.flow.gradients[0]}, domain={"buffer_cells": buf}, run=run)
     img, ri = run_image(img_sc, solid[buf:-buf], device=device)
-    assert rb.converged and ri.converged
+    assert (rb.converged and ri.converged) or not steady
     assert img.shape == bed.shape and (img.rho_low, img.rho_high) == (bed.rho_low, bed.rho_high)
     assert np.array_equal(np.asarray(img.solid_fraction) > 0.5, solid)  # the same lattice
     assert ri.extra["connected_porosity"] == pytest.approx(ri.porosity)
@@ -355,7 +359,8 @@ def test_voxelised_packing_image_against_the_grain_path(tmp_path, device):
     assert ri.k_m_s / rb.k_m_s == pytest.approx(ratio, rel=1e-3)
     assert ri.k_m_s / rb.k_m_s == pytest.approx(_plane_k(img, img.planes, True) / _plane_k(img, bed.planes, False),
                                                 rel=1e-3)
-    assert ri.k_m_s == pytest.approx(rb.k_m_s, rel=0.10)
+    if steady:
+        assert ri.k_m_s == pytest.approx(rb.k_m_s, rel=0.10)
 
 
 # ----------------------------------------------------------------------------- TIFF input
