@@ -356,8 +356,9 @@ def test_several_seeds_end_to_end(tmp_path, capsys):
     """`particles.seeds`: one packing and run per seed (single level, 6 cells/d), each in its own folder;
     the run folder's k is their mean, with their scatter."""
     out = tmp_path / "s"
-    rc = main(["run", "default", "--single", "--quiet", "--out", str(out), "--set", "particles.seeds=[0, 1]",
-               "--set", "domain.cells_per_diameter=6", "--set", "run.output_frames=0"])
+    rc = main(["run", "default", "--quiet", "--out", str(out), "--set", "particles.seeds=[0, 1]",
+               "--set", "run.sample_resolutions=each", "--set", "domain.cells_per_diameter=6",
+               "--set", "run.output_frames=0"])
     assert rc == 0
     line = capsys.readouterr().out
     d = json.loads((out / "results.json").read_text())
