@@ -66,7 +66,8 @@ def test_default_scene_results_json(default_run):
 
 @pytest.mark.slow
 def test_packaged_default_scene_results_json(tmp_path):
-    """The default scene as it ships (300 grains, its three-level ladder), shortened to 600 steps a level."""
+    """The default scene as it ships (five packings of 300 grains, each through the measured model), shortened to
+    600 steps a packing."""
     out = tmp_path / "default"
     assert main(["run", "--out", str(out), "--quiet", "--set", "run.max_steps=600", "--set", "run.output_frames=0",
                  "--set", "run.check_interval=100"]) == 0
