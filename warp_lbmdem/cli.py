@@ -112,14 +112,11 @@ def _check_bench_options(args):
     args.launch_sweep = parse_launch_sweep(getattr(args, "launch_sweep", None))
 
 
-#: the CUDA block sizes ``bench fluidization --launch-sweep`` takes
-BLOCK_DIMS = (32, 64, 96, 128, 192, 256, 384, 512, 1024)
-
-
 def parse_launch_sweep(text):
     """``--launch-sweep "128:0,256:128"``: (block_dim, max_registers) pairs, checked (exit 2 naming the
     option); None when not given."""
     from .errors import SceneError
+    from .lbm import BLOCK_DIMS
 
     if text is None:
         return None

@@ -369,6 +369,10 @@ class FluidModel:
         return st
 
 
+#: the CUDA block sizes the step kernels' launch probe takes (FluidSolver.set_launch)
+BLOCK_DIMS = (32, 64, 96, 128, 192, 256, 384, 512, 1024)
+
+
 def _step_seed(step: int) -> int:
     """The fp16 dither seed of a step (the same formula as ``reduce.advance_seed``)."""
     return int(step) * 2654435761 % 2147483647
@@ -799,7 +803,7 @@ class FluidSolver:
         ``max_registers`` registers a thread (0: the compiler's choice), which together set how many
         warps an SM holds.  The kernels are rebuilt and the recorded launches dropped (a Simulation's
         graphs must be dropped too: ``Simulation.set_fluid_launch``)."""
-        if int(block_dim) not in (32, 64, 96, 128, 192, 256, 384, 512, 1024):
+        if int(block_dim) not in BLOCK_DIMS:
             raise ValueError(f"block_dim must be a multiple of 32 in 32..1024 that the probe knows, got {block_dim}")
         if not (int(max_registers) == 0 or 32 <= int(max_registers) <= 255):
             raise ValueError(f"max_registers must be 0 (the compiler's choice) or 32..255, got {max_registers}")
