@@ -490,7 +490,11 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
         folder.on_interrupt = lambda e: interrupt_note(e, folder, _samples_phrase(seeds, out_dir, state["i"], e))
     with folder, contextlib.ExitStack() as stack:
         t0 = time.perf_counter()
-        first = sample_scene(scene, 0)
+        # (without run.resolutions every packing runs its one level: "first" changes nothing)
+        first_only = scene.run.sample_resolutions == "first" and scene.run.resolutions is not None
+        n0 = min(scene.run.resolutions) if first_only else None
+        sample_scenes = [sample_scene(scene, i, level=n0 if first_only and i > 0 else None) for i in range(len(seeds))]
+        first = sample_scenes[0]
         if first.run.resolutions is not None:
             check_ladder(first)
             key, _, unit = level_key(first)
@@ -509,10 +513,6 @@ def run_samples(scene, out_dir, device=None, resume=False, overwrite=False, prog
 
         per = []
         last = None
-        # (without run.resolutions every packing runs its one level: "first" changes nothing)
-        first_only = scene.run.sample_resolutions == "first" and scene.run.resolutions is not None
-        n0 = min(scene.run.resolutions) if first_only else None
-        sample_scenes = [sample_scene(scene, i, level=n0 if first_only and i > 0 else None) for i in range(len(seeds))]
         # the one-level samples that start afresh are deposited in worker processes meanwhile (one process:
         # none); a resumed sample's packing is its folder's
         from .distributed import world
